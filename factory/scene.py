@@ -1,0 +1,191 @@
+"""The frozen `Scene`: every parameter of one cloth simulation, validated before any compute.
+
+A scene is pure data. It is hashable, JSON round-trips exactly (`to_json` / `from_json`), and
+`validate()` rejects impossible physics (negative mass, zero spacing, a time step beyond the
+explicit stability limit) with a message naming the value, so no solver time is wasted on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, fields
+
+PIN_MODES = ("two_corners", "one_corner", "top_edge", "handle", "none")
+WIND_MODES = ("off", "constant", "gusty")
+ORIENTATIONS = ("horizontal", "vertical", "tilted")
+
+#: Safety factor on the explicit (symplectic Euler) stability limit dt < 2 / omega_max.
+STABILITY_SAFETY = 0.9
+
+
+class SceneError(ValueError):
+    """A scene parameter is invalid; the message names the parameter and the reason."""
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One cloth scene. Units: metres, kilograms, seconds; z is up.
+
+    Springs follow Hooke's law `F = k (|d| - L)` along the spring (k in N/m), with optional
+    damping `kd` on the relative velocity along the spring. `damping` is the global velocity
+    damping `c` of `a = a_pre - c v`, applied after `a_pre`, the learning target.
+    """
+
+    rows: int = 16
+    cols: int = 16
+    spacing: float = 0.025
+    mass: float = 0.01
+    k_struct: float = 1000.0
+    k_shear: float = 250.0
+    k_bend: float = 50.0
+    spring_damping: float = 0.0
+    damping: float = 0.5
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
+    pin: str = "two_corners"
+    handle_amplitude: float = 0.0
+    handle_frequency: float = 0.0
+    handle_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    wind: str = "off"
+    wind_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    wind_drag: float = 0.0
+    gust_amplitude: float = 0.0
+    gust_frequency: float = 0.0
+    orientation: str = "vertical"
+    tilt: float = 0.0
+    perturbation: float = 0.0
+    ground: bool = False
+    ground_height: float = 0.0
+    sphere: bool = False
+    sphere_center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sphere_radius: float = 0.0
+    friction: float = 0.0
+    strain_limit: float = 0.0
+    strain_iterations: int = 4
+    max_stretch: float = 3.0
+    dt: float = 0.001
+    n_steps: int = 1000
+    save_every: int = 10
+    seed: int = 0
+    index: int = 0
+
+    # ------------------------------------------------------------------ derived quantities
+    @property
+    def n_vertices(self) -> int:
+        return self.rows * self.cols
+
+    @property
+    def n_frames(self) -> int:
+        """Saved frames: steps 0, save_every, ..., n_steps."""
+        return self.n_steps // self.save_every + 1
+
+    @property
+    def width(self) -> float:
+        """The cloth's rest width: `max((cols-1) h, (rows-1) h)` (DESIGN's rel_rmse scale)."""
+        return max(self.cols - 1, self.rows - 1) * self.spacing
+
+    def omega_max(self) -> float:
+        """Upper bound on the highest angular frequency of the spring network at rest.
+
+        The stiffness matrix is a sum of per-family terms; each family's two stencil
+        directions act on orthogonal displacement components and each is a chain Laplacian
+        with largest eigenvalue 4k, so lambda_max <= 4 (k_struct + k_shear + k_bend).
+        (FINDINGS: 500/200/50 at m = 0.01 gives dt < 3.65e-3; measured limit 3.45e-3.)
+        """
+        return math.sqrt(4.0 * (self.k_struct + self.k_shear + self.k_bend) / self.mass)
+
+    def dt_limit(self) -> float:
+        """Largest dt the explicit integrator is guaranteed stable at (with safety factor)."""
+        w = self.omega_max()
+        # damping c and spring damping shrink the limit: dt < 2/w requires (c + damp) dt << 2
+        damp = self.damping + 4.0 * 3 * self.spring_damping / self.mass
+        lim = 2.0 / w if w > 0 else math.inf
+        if damp > 0:
+            lim = min(lim, 2.0 / damp)
+        return STABILITY_SAFETY * lim
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> Scene:
+        """Raise `SceneError` naming the first bad parameter; return self when valid."""
+
+        def bad(name: str, why: str) -> None:
+            raise SceneError(f"scene {self.index}: {name}={getattr(self, name)!r}: {why}")
+
+        for name in ("rows", "cols"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 3:
+                bad(name, "must be an integer >= 3 (bending springs span two cells)")
+        for name in ("spacing", "mass", "dt"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                bad(name, "must be a positive finite number")
+        for name in ("k_struct", "k_shear", "k_bend", "spring_damping", "damping",
+                     "wind_drag", "gust_amplitude", "gust_frequency", "handle_amplitude",
+                     "handle_frequency", "perturbation", "friction", "strain_limit"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                bad(name, "must be a non-negative finite number")
+        if self.k_struct <= 0:
+            bad("k_struct", "structural springs must have positive stiffness")
+        if self.friction > 1:
+            bad("friction", "must be in [0, 1]")
+        if self.pin not in PIN_MODES:
+            bad("pin", f"must be one of {PIN_MODES}")
+        if self.wind not in WIND_MODES:
+            bad("wind", f"must be one of {WIND_MODES}")
+        if self.orientation not in ORIENTATIONS:
+            bad("orientation", f"must be one of {ORIENTATIONS}")
+        for name in ("gravity", "handle_axis", "wind_velocity", "sphere_center"):
+            v = getattr(self, name)
+            if len(v) != 3 or not all(math.isfinite(float(t)) for t in v):
+                bad(name, "must be three finite numbers")
+        if self.sphere and self.sphere_radius <= 0:
+            bad("sphere_radius", "a sphere collider needs a positive radius")
+        if not isinstance(self.n_steps, int) or self.n_steps < 1:
+            bad("n_steps", "must be an integer >= 1")
+        if not isinstance(self.save_every, int) or not 1 <= self.save_every <= self.n_steps:
+            bad("save_every", "must be an integer in [1, n_steps]")
+        if not isinstance(self.strain_iterations, int) or self.strain_iterations < 0:
+            bad("strain_iterations", "must be a non-negative integer")
+        if not self.max_stretch > 1:
+            bad("max_stretch", "must be > 1 (a multiple of the rest length)")
+        lim = self.dt_limit()
+        if self.dt > lim:
+            raise SceneError(
+                f"scene {self.index}: dt={self.dt!r} exceeds the explicit stability limit "
+                f"{lim:.3g} s for k_struct={self.k_struct}, k_shear={self.k_shear}, "
+                f"k_bend={self.k_bend}, mass={self.mass} (omega_max={self.omega_max():.4g} "
+                f"rad/s); lower dt or the stiffness, or raise the mass"
+            )
+        return self
+
+    # ------------------------------------------------------------------ (de)serialisation
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Scene:
+        names = {f.name: f for f in fields(cls)}
+        unknown = set(d) - set(names)
+        if unknown:
+            raise SceneError(f"unknown scene parameter(s): {sorted(unknown)}")
+        kw = {}
+        for k, v in d.items():
+            if isinstance(v, list):
+                v = tuple(float(t) for t in v)
+            kw[k] = v
+        return cls(**kw)
+
+    @classmethod
+    def from_json(cls, s: str) -> Scene:
+        return cls.from_dict(json.loads(s))
+
+    def replace(self, **changes) -> Scene:
+        return dataclasses.replace(self, **changes)

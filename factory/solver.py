@@ -1,0 +1,416 @@
+"""The ground-truth mass-spring solver: numba kernels over grid stencils, float64.
+
+State lives in structure-of-arrays layout `(3, rows, cols)` inside the solver so the inner loop
+over columns is contiguous and the compiler vectorises it; the public API takes and returns the
+`(V, 3)` layout the shards use. One step (DESIGN, "Physics"):
+
+    a_pre = (F_springs + F_wind) / m + g          # the learning target
+    v    += dt (a_pre - c v)                      # global damping after a_pre
+    x    += dt v                                  # semi-implicit (symplectic) Euler
+    pins follow their script; Provot strain limit; colliders project out
+
+`simulate(scene)` runs a whole scene inside one compiled loop (no per-step Python overhead)
+and returns every `save_every`-th state. `Physics` exposes the same force law and integrator
+step by step for rollouts and for relabelling arbitrary states.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from factory import cloth
+from factory.scene import Scene
+
+_JIT = dict(cache=True, error_model="numpy")
+
+# indices into the packed parameter vector
+(K_STRUCT, K_SHEAR, K_BEND, KD, DAMP, GX, GY, GZ, MASS, H, WIND, WX, WY, WZ, WDRAG, GUST_A,
+ GUST_F, HAND_A, HAND_F, HAX, HAY, HAZ, HANDLE, GROUND, GROUND_Z, SPHERE, SX, SY, SZ, SR,
+ FRICTION, STRAIN, STRAIN_IT, DT, MAX_STRETCH, N_PARAMS) = range(36)
+
+OK, NONFINITE, OVERSTRETCHED = 0, 1, 2
+
+
+class SolverError(RuntimeError):
+    """A scene went unstable; names the scene, the step and why."""
+
+    def __init__(self, scene_index: int, step: int, reason: str):
+        super().__init__(f"scene {scene_index}: unstable at step {step}: {reason}")
+        self.scene_index, self.step, self.reason = scene_index, step, reason
+
+
+def pack_params(scene: Scene) -> np.ndarray:
+    """The scene's physics as one float64 vector for the compiled kernels."""
+    p = np.zeros(N_PARAMS)
+    p[K_STRUCT], p[K_SHEAR], p[K_BEND] = scene.k_struct, scene.k_shear, scene.k_bend
+    p[KD], p[DAMP] = scene.spring_damping, scene.damping
+    p[GX:GZ + 1] = scene.gravity
+    p[MASS], p[H] = scene.mass, scene.spacing
+    p[WIND] = {"off": 0, "constant": 1, "gusty": 2}[scene.wind]
+    p[WX:WZ + 1] = scene.wind_velocity
+    p[WDRAG], p[GUST_A], p[GUST_F] = scene.wind_drag, scene.gust_amplitude, scene.gust_frequency
+    p[HAND_A], p[HAND_F] = scene.handle_amplitude, scene.handle_frequency
+    ax = np.asarray(scene.handle_axis, dtype=float)
+    n = np.linalg.norm(ax)
+    p[HAX:HAZ + 1] = ax / n if n > 0 else ax
+    p[HANDLE] = 1.0 if scene.pin == "handle" else 0.0
+    p[GROUND], p[GROUND_Z] = float(scene.ground), scene.ground_height
+    p[SPHERE] = float(scene.sphere)
+    p[SX:SZ + 1] = scene.sphere_center
+    p[SR], p[FRICTION] = scene.sphere_radius, scene.friction
+    p[STRAIN], p[STRAIN_IT] = scene.strain_limit, scene.strain_iterations
+    p[DT], p[MAX_STRETCH] = scene.dt, scene.max_stretch
+    return p
+
+
+# ---------------------------------------------------------------------------- kernels
+@nb.njit(**_JIT)
+def _stencil_forces(X, V, F, buf, dr, dc, L, k, kd):
+    """Add the forces of one spring stencil to F; return the largest stretch |d| / L."""
+    R, C = X.shape[1], X.shape[2]
+    c0 = max(0, -dc)
+    c1 = C - max(dc, 0)
+    smax = 0.0
+    inv_l0 = 1.0 / L
+    for r in range(R - dr):
+        r2 = r + dr
+        for c in range(c0, c1):
+            c2 = c + dc
+            dx = X[0, r2, c2] - X[0, r, c]
+            dy = X[1, r2, c2] - X[1, r, c]
+            dz = X[2, r2, c2] - X[2, r, c]
+            dvx = V[0, r2, c2] - V[0, r, c]
+            dvy = V[1, r2, c2] - V[1, r, c]
+            dvz = V[2, r2, c2] - V[2, r, c]
+            l2 = dx * dx + dy * dy + dz * dz
+            l = math.sqrt(l2)
+            inv = 1.0 / l
+            s = k * (l - L) * inv + kd * (dvx * dx + dvy * dy + dvz * dz) * inv * inv
+            buf[0, c] = s * dx
+            buf[1, c] = s * dy
+            buf[2, c] = s * dz
+            st = l * inv_l0
+            smax = st if st > smax else smax
+        for d in range(3):
+            for c in range(c0, c1):
+                F[d, r, c] += buf[d, c]
+            for c in range(c0, c1):
+                F[d, r2, c + dc] -= buf[d, c]
+    return smax
+
+
+@nb.njit(**_JIT)
+def _wind_velocity(P, t, out):
+    mode = P[WIND]
+    g = 1.0
+    if mode == 2.0:
+        w = 2.0 * math.pi * P[GUST_F] * t
+        g = 1.0 + P[GUST_A] * (0.6 * math.sin(w) + 0.4 * math.sin(2.7 * w + 1.3))
+    for d in range(3):
+        out[d] = P[WX + d] * g if mode > 0.0 else 0.0
+
+
+@nb.njit(**_JIT)
+def _accel_pre(X, V, P, t, A, buf):
+    """a_pre = (springs + wind) / m + g into A; return the largest spring stretch."""
+    A[:] = 0.0
+    h = P[H]
+    kd = P[KD]
+    s1 = _stencil_forces(X, V, A, buf, 0, 1, h, P[K_STRUCT], kd)
+    s2 = _stencil_forces(X, V, A, buf, 1, 0, h, P[K_STRUCT], kd)
+    smax = max(s1, s2)
+    if P[K_SHEAR] != 0.0 or kd != 0.0:
+        ls = h * math.sqrt(2.0)
+        smax = max(smax, _stencil_forces(X, V, A, buf, 1, 1, ls, P[K_SHEAR], kd))
+        smax = max(smax, _stencil_forces(X, V, A, buf, 1, -1, ls, P[K_SHEAR], kd))
+    if P[K_BEND] != 0.0 or kd != 0.0:
+        _stencil_forces(X, V, A, buf, 0, 2, 2.0 * h, P[K_BEND], kd)
+        _stencil_forces(X, V, A, buf, 2, 0, 2.0 * h, P[K_BEND], kd)
+    inv_m = 1.0 / P[MASS]
+    w = np.empty(3)
+    _wind_velocity(P, t, w)
+    drag = P[WDRAG] if P[WIND] > 0.0 else 0.0
+    R, C = X.shape[1], X.shape[2]
+    for d in range(3):
+        g = P[GX + d]
+        wd = w[d]
+        for r in range(R):
+            for c in range(C):
+                A[d, r, c] = (A[d, r, c] + drag * (wd - V[d, r, c])) * inv_m + g
+    return smax
+
+
+@nb.njit(**_JIT)
+def _pin_state(P, X0, pr, pc, t, X, V):
+    """Place pinned vertices at their scripted position and velocity at time t."""
+    amp = P[HAND_A] * P[HANDLE]
+    om = 2.0 * math.pi * P[HAND_F]
+    s = amp * math.sin(om * t)
+    sd = amp * om * math.cos(om * t)
+    for q in range(pr.shape[0]):
+        r, c = pr[q], pc[q]
+        for d in range(3):
+            X[d, r, c] = X0[d, r, c] + s * P[HAX + d]
+            V[d, r, c] = sd * P[HAX + d]
+
+
+@nb.njit(**_JIT)
+def _strain_limit(P, X, free, Xb):
+    """Provot (1995): shorten structural and shear springs stretched past (1 + tau) L."""
+    tau = P[STRAIN]
+    h = P[H]
+    R, C = X.shape[1], X.shape[2]
+    for _ in range(int(P[STRAIN_IT])):
+        for q in range(4):
+            dr = 0 if q == 0 else 1
+            dc = 1 if q == 0 else (0 if q == 1 else (1 if q == 2 else -1))
+            L = h if q < 2 else h * math.sqrt(2.0)
+            lmax = (1.0 + tau) * L
+            for r in range(R - dr):
+                for c in range(max(0, -dc), C - max(dc, 0)):
+                    r2, c2 = r + dr, c + dc
+                    dx = X[0, r2, c2] - X[0, r, c]
+                    dy = X[1, r2, c2] - X[1, r, c]
+                    dz = X[2, r2, c2] - X[2, r, c]
+                    l = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    if l <= lmax:
+                        continue
+                    fa, fb = free[r, c], free[r2, c2]
+                    if not (fa or fb):
+                        continue
+                    corr = (l - lmax) / l
+                    wa = 0.5 if (fa and fb) else (1.0 if fa else 0.0)
+                    wb = 1.0 - wa if fb else 0.0
+                    X[0, r, c] += wa * corr * dx
+                    X[1, r, c] += wa * corr * dy
+                    X[2, r, c] += wa * corr * dz
+                    X[0, r2, c2] -= wb * corr * dx
+                    X[1, r2, c2] -= wb * corr * dy
+                    X[2, r2, c2] -= wb * corr * dz
+
+
+@nb.njit(**_JIT)
+def _collide(P, X, V, free):
+    """Project vertices out of the ground plane and the sphere; cancel inward velocity."""
+    R, C = X.shape[1], X.shape[2]
+    mu = P[FRICTION]
+    if P[GROUND] > 0.0:
+        z0 = P[GROUND_Z]
+        for r in range(R):
+            for c in range(C):
+                if free[r, c] and X[2, r, c] < z0:
+                    X[2, r, c] = z0
+                    if V[2, r, c] < 0.0:
+                        V[2, r, c] = 0.0
+                    V[0, r, c] *= 1.0 - mu
+                    V[1, r, c] *= 1.0 - mu
+    if P[SPHERE] > 0.0:
+        rad = P[SR]
+        for r in range(R):
+            for c in range(C):
+                if not free[r, c]:
+                    continue
+                ex = X[0, r, c] - P[SX]
+                ey = X[1, r, c] - P[SY]
+                ez = X[2, r, c] - P[SZ]
+                dd = math.sqrt(ex * ex + ey * ey + ez * ez)
+                if dd >= rad or dd == 0.0:
+                    continue
+                nx, ny, nz = ex / dd, ey / dd, ez / dd
+                X[0, r, c] = P[SX] + rad * nx
+                X[1, r, c] = P[SY] + rad * ny
+                X[2, r, c] = P[SZ] + rad * nz
+                vn = V[0, r, c] * nx + V[1, r, c] * ny + V[2, r, c] * nz
+                if vn < 0.0:
+                    V[0, r, c] -= vn * nx
+                    V[1, r, c] -= vn * ny
+                    V[2, r, c] -= vn * nz
+                    vn = 0.0
+                for d, nd in ((0, nx), (1, ny), (2, nz)):
+                    tang = V[d, r, c] - vn * nd
+                    V[d, r, c] -= mu * tang
+
+
+@nb.njit(**_JIT)
+def _integrate(P, X, V, A, X0, pr, pc, free, t, Xb):
+    """Advance one step from a_pre in A (global damping applied here) to time t + dt."""
+    dt = P[DT]
+    c = P[DAMP]
+    R, C = X.shape[1], X.shape[2]
+    for d in range(3):
+        for r in range(R):
+            for cc in range(C):
+                v = V[d, r, cc] + dt * (A[d, r, cc] - c * V[d, r, cc])
+                V[d, r, cc] = v
+                X[d, r, cc] += dt * v
+    _pin_state(P, X0, pr, pc, t + dt, X, V)
+    if P[STRAIN] > 0.0:
+        Xb[:] = X
+        _strain_limit(P, X, free, Xb)
+        inv_dt = 1.0 / dt
+        for d in range(3):
+            for r in range(R):
+                for cc in range(C):
+                    V[d, r, cc] += (X[d, r, cc] - Xb[d, r, cc]) * inv_dt
+    if P[GROUND] > 0.0 or P[SPHERE] > 0.0:
+        _collide(P, X, V, free)
+
+
+@nb.njit(**_JIT)
+def _all_finite(X, V):
+    s = 0.0
+    for d in range(3):
+        for r in range(X.shape[1]):
+            for c in range(X.shape[2]):
+                s += X[d, r, c] * 0.0 + V[d, r, c] * 0.0
+    return s == 0.0
+
+
+@nb.njit(**_JIT)
+def _run(P, X, V, X0, pr, pc, free, n_steps, save_every, OX, OV, OA):
+    """Whole-scene loop. Returns (status, step, stretch) with status OK/NONFINITE/OVERSTRETCHED."""
+    A = np.zeros_like(X)
+    Xb = np.zeros_like(X)
+    buf = np.zeros((3, X.shape[2]))
+    dt = P[DT]
+    f = 0
+    for n in range(n_steps + 1):
+        t = n * dt
+        smax = _accel_pre(X, V, P, t, A, buf)
+        if not (_all_finite(X, V) and smax == smax):
+            return NONFINITE, n, smax
+        if smax > P[MAX_STRETCH]:
+            return OVERSTRETCHED, n, smax
+        if n % save_every == 0:
+            OX[f] = X
+            OV[f] = V
+            OA[f] = A
+            f += 1
+        if n == n_steps:
+            break
+        _integrate(P, X, V, A, X0, pr, pc, free, t, Xb)
+    return OK, n_steps, 0.0
+
+
+# ---------------------------------------------------------------------------- public API
+def to_soa(a: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """`(V, 3)` -> contiguous float64 `(3, rows, cols)`."""
+    return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(rows, cols, 3)
+                                .transpose(2, 0, 1))
+
+
+def from_soa(a: np.ndarray) -> np.ndarray:
+    """`(..., 3, rows, cols)` -> `(..., V, 3)`."""
+    lead = a.shape[:-3]
+    return np.moveaxis(a, -3, -1).reshape(*lead, -1, 3)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Saved states of one scene: `x`, `v`, `a_pre` of shape `(frames, V, 3)`, float64."""
+
+    scene: Scene
+    x: np.ndarray
+    v: np.ndarray
+    a_pre: np.ndarray
+    rest: np.ndarray
+    pinned: np.ndarray
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.arange(self.x.shape[0]) * self.scene.save_every * self.scene.dt
+
+
+class Physics:
+    """The force law and integrator of one scene, for stepping outside `simulate`.
+
+    Holds the packed parameters, the pin script's anchor positions and scratch buffers, so a
+    rollout can mix learned and physical accelerations step by step.
+    """
+
+    def __init__(self, scene: Scene):
+        scene.validate()
+        self.scene = scene
+        self.P = pack_params(scene)
+        R, C = scene.rows, scene.cols
+        self.pinned = cloth.pinned_mask(scene)
+        self.free2d = ~self.pinned.reshape(R, C)
+        pr, pc = np.nonzero(self.pinned.reshape(R, C))
+        self.pr, self.pc = pr.astype(np.int64), pc.astype(np.int64)
+        self.X0 = to_soa(cloth.initial_positions(scene), R, C)
+        self._A = np.zeros((3, R, C))
+        self._Xb = np.zeros((3, R, C))
+        self._buf = np.zeros((3, C))
+
+    def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and velocities `(V, 3)` at t = 0 (pins at their script)."""
+        X = self.X0.copy()
+        V = np.zeros_like(X)
+        _pin_state(self.P, self.X0, self.pr, self.pc, 0.0, X, V)
+        return from_soa(X), from_soa(V)
+
+    def accel_pre(self, x: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
+        """a_pre `(V, 3)` at an arbitrary state: exact labels anywhere (noise injection)."""
+        R, C = self.scene.rows, self.scene.cols
+        A = np.zeros((3, R, C))
+        _accel_pre(to_soa(x, R, C), to_soa(v, R, C), self.P, float(t), A, self._buf)
+        return from_soa(A)
+
+    def max_stretch(self, x: np.ndarray) -> float:
+        """Largest |d| / L over all springs at positions x."""
+        R, C = self.scene.rows, self.scene.cols
+        X = to_soa(x, R, C)
+        return float(_accel_pre(X, np.zeros_like(X), self.P, 0.0, self._A, self._buf))
+
+    def step(self, x: np.ndarray, v: np.ndarray, a_pre: np.ndarray, t: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """One integrator step from state (x, v) at time t with the given a_pre."""
+        R, C = self.scene.rows, self.scene.cols
+        X, V = to_soa(x, R, C), to_soa(v, R, C)
+        A = to_soa(a_pre, R, C)
+        _integrate(self.P, X, V, A, self.X0, self.pr, self.pc, self.free2d, float(t), self._Xb)
+        return from_soa(X), from_soa(V)
+
+
+def simulate(scene: Scene) -> Trajectory:
+    """Run a scene to `n_steps`; return the saved frames. Raises `SolverError` if unstable."""
+    ph = Physics(scene)
+    R, C = scene.rows, scene.cols
+    x0, v0 = ph.initial_state()
+    X, V = to_soa(x0, R, C), to_soa(v0, R, C)
+    nf = scene.n_frames
+    OX = np.empty((nf, 3, R, C))
+    OV = np.empty((nf, 3, R, C))
+    OA = np.empty((nf, 3, R, C))
+    status, step, smax = _run(ph.P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d, scene.n_steps,
+                              scene.save_every, OX, OV, OA)
+    if status == NONFINITE:
+        raise SolverError(scene.index, int(step), "non-finite position or velocity")
+    if status == OVERSTRETCHED:
+        raise SolverError(scene.index, int(step),
+                          f"a spring stretched to {smax:.3g}x its rest length "
+                          f"(bound max_stretch={scene.max_stretch})")
+    return Trajectory(scene, from_soa(OX), from_soa(OV), from_soa(OA),
+                      cloth.rest_positions(scene), ph.pinned)
+
+
+def steps_per_call_kernel(scene: Scene, n_steps: int) -> float:
+    """Run n_steps without saving (for benchmarks); returns wall seconds."""
+    import time
+
+    ph = Physics(scene)
+    R, C = scene.rows, scene.cols
+    x0, v0 = ph.initial_state()
+    X, V = to_soa(x0, R, C), to_soa(v0, R, C)
+    O = np.empty((1, 3, R, C))
+    t0 = time.perf_counter()
+    status, step, _ = _run(ph.P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d, n_steps, n_steps + 1,
+                           O, O, O)
+    elapsed = time.perf_counter() - t0
+    if status != OK:
+        raise SolverError(scene.index, int(step), "unstable during benchmark")
+    return elapsed

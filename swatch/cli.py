@@ -1,0 +1,65 @@
+"""The `swatch` console script: one subcommand per pipeline stage.
+
+Each stage module exposes `main(argv: list[str] | None) -> int` with its own argparse parser;
+this dispatcher only lists stages whose module is present, so `swatch --help` never shows a
+command that does not work.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+
+#: subcommand -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "generate": ("factory.generate", "simulate randomized scenes into sharded HDF5 (MPI)"),
+    "verify": ("factory.verify", "check every shard of a dataset against dataset.json"),
+    "features": ("learn.dataset", "distributed feature pass: dataset -> feature shards + stats"),
+    "train": ("learn.train", "data-parallel training of linear / knn / forest / mlp models"),
+    "rollout": ("rollout.cli", "learned rollout of scenes: metrics.json + VTK series"),
+    "evaluate": ("rollout.evaluate", "roll a model out on held-out scenes, summarise metrics"),
+    "report": ("rollout.report", "speed vs accuracy, stability and capacity report"),
+    "bench": ("bench.cli", "side-by-side benchmarks that print ratios"),
+    "pipeline": ("swatch.pipeline", "all stages from one job config"),
+}
+
+
+def available() -> dict[str, tuple[str, str]]:
+    """The subcommands whose stage module is installed."""
+    out = {}
+    for name, (mod, doc) in COMMANDS.items():
+        try:
+            found = importlib.util.find_spec(mod) is not None
+        except ModuleNotFoundError:
+            found = False
+        if found:
+            out[name] = (mod, doc)
+    return out
+
+
+def usage(cmds: dict[str, tuple[str, str]]) -> str:
+    lines = ["usage: swatch <command> [options]   (or: mpiexec -n N swatch <command> ...)", "",
+             "swatch: MPI batch data factory and trainer for data-driven cloth simulation.", "",
+             "commands:"]
+    lines += [f"  {n:<10} {d}" for n, (_, d) in cmds.items()]
+    lines += ["", "Run `swatch <command> --help` for the options of one command."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cmds = available()
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage(cmds))
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in cmds:
+        print(f"swatch: unknown command {name!r}\n\n{usage(cmds)}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(cmds[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
