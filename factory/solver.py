@@ -25,7 +25,7 @@ import numpy as np
 from factory import cloth
 from factory.scene import Scene
 
-_JIT = dict(cache=True, error_model="numpy")
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
 
 # indices into the packed parameter vector
 (K_STRUCT, K_SHEAR, K_BEND, KD, DAMP, GX, GY, GZ, MASS, H, WIND, WX, WY, WZ, WDRAG, GUST_A,
@@ -68,39 +68,85 @@ def pack_params(scene: Scene) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- kernels
-@nb.njit(**_JIT)
-def _stencil_forces(X, V, F, buf, dr, dc, L, k, kd):
-    """Add the forces of one spring stencil to F; return the largest stretch |d| / L."""
+# The row kernels run with fastmath (no NaN/inf semantics, FMA contraction) so LLVM vectorises
+# the square roots; they contain no comparisons. NaN detection happens outside them, in
+# functions compiled without fastmath (`_stencil_forces` stretch scan, `_all_finite`).
+_FAST = dict(cache=True, nogil=True, error_model="numpy", fastmath={"nsz", "contract", "arcp", "nnan",
+                                                         "ninf"})
+
+
+@nb.njit(**_FAST)
+def _stencil_springs(X, V, S, Lb, dr, dc, L, k, kd):
+    """Force on the first endpoint of every spring (r, c) -> (r+dr, c+dc) into S[:, r, c - c0];
+    spring lengths into Lb. Spring damping kd acts on the relative velocity along the spring.
+    """
     R, C = X.shape[1], X.shape[2]
     c0 = max(0, -dc)
-    c1 = C - max(dc, 0)
-    smax = 0.0
-    inv_l0 = 1.0 / L
+    n = C - abs(dc)
     for r in range(R - dr):
         r2 = r + dr
-        for c in range(c0, c1):
-            c2 = c + dc
-            dx = X[0, r2, c2] - X[0, r, c]
-            dy = X[1, r2, c2] - X[1, r, c]
-            dz = X[2, r2, c2] - X[2, r, c]
-            dvx = V[0, r2, c2] - V[0, r, c]
-            dvy = V[1, r2, c2] - V[1, r, c]
-            dvz = V[2, r2, c2] - V[2, r, c]
-            l2 = dx * dx + dy * dy + dz * dz
-            l = math.sqrt(l2)
-            inv = 1.0 / l
-            s = k * (l - L) * inv + kd * (dvx * dx + dvy * dy + dvz * dz) * inv * inv
-            buf[0, c] = s * dx
-            buf[1, c] = s * dy
-            buf[2, c] = s * dz
-            st = l * inv_l0
-            smax = st if st > smax else smax
-        for d in range(3):
-            for c in range(c0, c1):
-                F[d, r, c] += buf[d, c]
-            for c in range(c0, c1):
-                F[d, r2, c + dc] -= buf[d, c]
-    return smax
+        if kd == 0.0:
+            for c in range(n):
+                ca = c0 + c
+                cb = ca + dc
+                dx = X[0, r2, cb] - X[0, r, ca]
+                dy = X[1, r2, cb] - X[1, r, ca]
+                dz = X[2, r2, cb] - X[2, r, ca]
+                l = math.sqrt(dx * dx + dy * dy + dz * dz)
+                s = k * (1.0 - L / l)
+                S[0, r, c] = s * dx
+                S[1, r, c] = s * dy
+                S[2, r, c] = s * dz
+                Lb[r, c] = l
+        else:
+            for c in range(n):
+                ca = c0 + c
+                cb = ca + dc
+                dx = X[0, r2, cb] - X[0, r, ca]
+                dy = X[1, r2, cb] - X[1, r, ca]
+                dz = X[2, r2, cb] - X[2, r, ca]
+                dvx = V[0, r2, cb] - V[0, r, ca]
+                dvy = V[1, r2, cb] - V[1, r, ca]
+                dvz = V[2, r2, cb] - V[2, r, ca]
+                l2 = dx * dx + dy * dy + dz * dz
+                l = math.sqrt(l2)
+                s = k * (1.0 - L / l) + kd * (dvx * dx + dvy * dy + dvz * dz) / l2
+                S[0, r, c] = s * dx
+                S[1, r, c] = s * dy
+                S[2, r, c] = s * dz
+                Lb[r, c] = l
+
+
+@nb.njit(**_FAST)
+def _scatter(F, S, dr, dc):
+    """F[a] += S, F[b] -= S for the springs a=(r, c) -> b=(r+dr, c+dc) of one stencil."""
+    R, C = F.shape[1], F.shape[2]
+    c0 = max(0, -dc)
+    n = C - abs(dc)
+    for d in range(3):
+        for r in range(R - dr):
+            for c in range(n):
+                F[d, r, c0 + c] += S[d, r, c]
+        for r in range(R - dr):
+            for c in range(n):
+                F[d, r + dr, c0 + dc + c] -= S[d, r, c]
+
+
+@nb.njit(**_JIT)
+def _stencil_forces(X, V, F, S, Lb, dr, dc, L, k, kd):
+    """Add one stencil's spring forces to F; return the largest stretch |d| / L.
+
+    Compiled without fastmath so that a NaN length makes the returned stretch NaN.
+    """
+    _stencil_springs(X, V, S, Lb, dr, dc, L, k, kd)
+    _scatter(F, S, dr, dc)
+    lmax = 0.0
+    for r in range(X.shape[1] - dr):
+        for c in range(X.shape[2] - abs(dc)):
+            l = Lb[r, c]
+            if not l <= lmax:  # also taken for NaN
+                lmax = l
+    return lmax / L
 
 
 @nb.njit(**_JIT)
@@ -115,21 +161,25 @@ def _wind_velocity(P, t, out):
 
 
 @nb.njit(**_JIT)
-def _accel_pre(X, V, P, t, A, buf):
-    """a_pre = (springs + wind) / m + g into A; return the largest spring stretch."""
+def _accel_pre(X, V, P, t, A, S, Lb):
+    """a_pre = (springs + wind) / m + g into A; return the largest spring stretch.
+
+    S `(3, rows, cols)` and Lb `(rows, cols)` are scratch buffers.
+    """
     A[:] = 0.0
     h = P[H]
     kd = P[KD]
-    s1 = _stencil_forces(X, V, A, buf, 0, 1, h, P[K_STRUCT], kd)
-    s2 = _stencil_forces(X, V, A, buf, 1, 0, h, P[K_STRUCT], kd)
-    smax = max(s1, s2)
+    s1 = _stencil_forces(X, V, A, S, Lb, 0, 1, h, P[K_STRUCT], kd)
+    s2 = _stencil_forces(X, V, A, S, Lb, 1, 0, h, P[K_STRUCT], kd)
+    smax = s1 if not s1 <= s2 else s2
     if P[K_SHEAR] != 0.0 or kd != 0.0:
         ls = h * math.sqrt(2.0)
-        smax = max(smax, _stencil_forces(X, V, A, buf, 1, 1, ls, P[K_SHEAR], kd))
-        smax = max(smax, _stencil_forces(X, V, A, buf, 1, -1, ls, P[K_SHEAR], kd))
+        for dc in (1, -1):
+            s3 = _stencil_forces(X, V, A, S, Lb, 1, dc, ls, P[K_SHEAR], kd)
+            smax = s3 if not s3 <= smax else smax
     if P[K_BEND] != 0.0 or kd != 0.0:
-        _stencil_forces(X, V, A, buf, 0, 2, 2.0 * h, P[K_BEND], kd)
-        _stencil_forces(X, V, A, buf, 2, 0, 2.0 * h, P[K_BEND], kd)
+        _stencil_forces(X, V, A, S, Lb, 0, 2, 2.0 * h, P[K_BEND], kd)
+        _stencil_forces(X, V, A, S, Lb, 2, 0, 2.0 * h, P[K_BEND], kd)
     inv_m = 1.0 / P[MASS]
     w = np.empty(3)
     _wind_velocity(P, t, w)
@@ -275,12 +325,13 @@ def _run(P, X, V, X0, pr, pc, free, n_steps, save_every, OX, OV, OA):
     """Whole-scene loop. Returns (status, step, stretch) with status OK/NONFINITE/OVERSTRETCHED."""
     A = np.zeros_like(X)
     Xb = np.zeros_like(X)
-    buf = np.zeros((3, X.shape[2]))
+    S = np.zeros_like(X)
+    Lb = np.zeros(X.shape[1:])
     dt = P[DT]
     f = 0
     for n in range(n_steps + 1):
         t = n * dt
-        smax = _accel_pre(X, V, P, t, A, buf)
+        smax = _accel_pre(X, V, P, t, A, S, Lb)
         if not (_all_finite(X, V) and smax == smax):
             return NONFINITE, n, smax
         if smax > P[MAX_STRETCH]:
@@ -344,7 +395,8 @@ class Physics:
         self.X0 = to_soa(cloth.initial_positions(scene), R, C)
         self._A = np.zeros((3, R, C))
         self._Xb = np.zeros((3, R, C))
-        self._buf = np.zeros((3, C))
+        self._S = np.zeros((3, R, C))
+        self._Lb = np.zeros((R, C))
 
     def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions and velocities `(V, 3)` at t = 0 (pins at their script)."""
@@ -357,14 +409,14 @@ class Physics:
         """a_pre `(V, 3)` at an arbitrary state: exact labels anywhere (noise injection)."""
         R, C = self.scene.rows, self.scene.cols
         A = np.zeros((3, R, C))
-        _accel_pre(to_soa(x, R, C), to_soa(v, R, C), self.P, float(t), A, self._buf)
+        _accel_pre(to_soa(x, R, C), to_soa(v, R, C), self.P, float(t), A, self._S, self._Lb)
         return from_soa(A)
 
     def max_stretch(self, x: np.ndarray) -> float:
         """Largest |d| / L over all springs at positions x."""
         R, C = self.scene.rows, self.scene.cols
         X = to_soa(x, R, C)
-        return float(_accel_pre(X, np.zeros_like(X), self.P, 0.0, self._A, self._buf))
+        return float(_accel_pre(X, np.zeros_like(X), self.P, 0.0, self._A, self._S, self._Lb))
 
     def step(self, x: np.ndarray, v: np.ndarray, a_pre: np.ndarray, t: float
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -376,11 +428,18 @@ class Physics:
         return from_soa(X), from_soa(V)
 
 
-def simulate(scene: Scene) -> Trajectory:
-    """Run a scene to `n_steps`; return the saved frames. Raises `SolverError` if unstable."""
+def simulate(scene: Scene, x0: np.ndarray | None = None, v0: np.ndarray | None = None
+             ) -> Trajectory:
+    """Run a scene to `n_steps`; return the saved frames. Raises `SolverError` if unstable.
+
+    `x0`, `v0` `(V, 3)` override the scene's initial state (tests, restarts); pinned vertices
+    still follow their script from the scene's own initial positions.
+    """
     ph = Physics(scene)
     R, C = scene.rows, scene.cols
-    x0, v0 = ph.initial_state()
+    xi, vi = ph.initial_state()
+    x0 = xi if x0 is None else np.asarray(x0, dtype=np.float64)
+    v0 = vi if v0 is None else np.asarray(v0, dtype=np.float64)
     X, V = to_soa(x0, R, C), to_soa(v0, R, C)
     nf = scene.n_frames
     OX = np.empty((nf, 3, R, C))

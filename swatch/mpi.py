@@ -44,50 +44,75 @@ def abort_on_error(comm: MPI.Comm) -> Iterator[None]:
 
 
 class WorkCounter:
-    """A shared counter: `next()` atomically returns 0, 1, 2, ... across all ranks.
+    """A shared counter: `next()` returns 0, 1, 2, ... across all ranks, each value once.
 
-    Uses an MPI window on rank 0 with `Fetch_and_op` (passive target), so handing out an item
-    needs no cooperation from any other rank. Create and `free()` collectively.
+    Rank 0 serves the counter from a background thread that polls for requests (sleeping
+    between polls, so it costs no CPU), while its main thread takes values from the same
+    counter under a lock; other ranks ask rank 0 with a send/recv. One-sided MPI atomics would
+    be simpler, but MPICH only progresses them when the target rank enters MPI, which turns
+    "dynamic" handout into lockstep while rank 0 computes. Create and `free()` collectively;
+    each rank must keep calling `next()` until it returns a value >= `n_items`.
     """
 
-    def __init__(self, comm: MPI.Comm):
-        self.comm = comm
-        itemsize = MPI.INT64_T.Get_size()
-        size = itemsize if comm.Get_rank() == 0 else 0
-        self.win = MPI.Win.Allocate(size, itemsize, comm=comm)
-        if comm.Get_rank() == 0:
-            self.win.Lock(0)
-            self.win.Put([bytearray(itemsize), MPI.BYTE], 0)
-            self.win.Unlock(0)
-        comm.Barrier()
-        import numpy as np
+    _REQ, _REP = 11, 12
 
-        self._one = np.ones(1, dtype=np.int64)
-        self._out = np.zeros(1, dtype=np.int64)
+    def __init__(self, comm: MPI.Comm, n_items: int, poll: float = 5e-4):
+        import threading
+
+        self.comm = comm.Dup()
+        self.n_items = n_items
+        self._value = 0
+        self._lock = threading.Lock()
+        self._thread = None
+        if self.comm.Get_rank() == 0 and self.comm.Get_size() > 1:
+            self._thread = threading.Thread(target=self._serve, args=(poll,), daemon=True)
+            self._thread.start()
+
+    def _take(self) -> int:
+        with self._lock:
+            v = self._value
+            if v < self.n_items:
+                self._value += 1
+            return v
+
+    def _serve(self, poll: float) -> None:
+        import time
+
+        done = 0
+        status = MPI.Status()
+        while done < self.comm.Get_size() - 1:
+            if self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=self._REQ, status=status):
+                src = status.Get_source()
+                self.comm.recv(source=src, tag=self._REQ)
+                v = self._take()
+                self.comm.send(v, dest=src, tag=self._REP)
+                if v >= self.n_items:
+                    done += 1
+            else:
+                time.sleep(poll)
 
     def next(self) -> int:
-        self.win.Lock(0)
-        self.win.Fetch_and_op([self._one, MPI.INT64_T], [self._out, MPI.INT64_T], 0, 0,
-                              MPI.SUM)
-        self.win.Unlock(0)
-        return int(self._out[0])
+        if self.comm.Get_rank() == 0:
+            return self._take()
+        self.comm.send(None, dest=0, tag=self._REQ)
+        return int(self.comm.recv(source=0, tag=self._REP))
 
     def free(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
         self.comm.Barrier()
-        self.win.Free()
+        self.comm.Free()
 
 
 def dynamic_items(comm: MPI.Comm, n_items: int) -> Iterator[int]:
     """Yield the item indices this rank takes, handed out dynamically across ranks."""
-    counter = WorkCounter(comm)
-    try:
-        while True:
-            i = counter.next()
-            if i >= n_items:
-                break
-            yield i
-    finally:
-        counter.free()
+    counter = WorkCounter(comm, n_items)
+    while True:
+        i = counter.next()
+        if i >= n_items:
+            break
+        yield i
+    counter.free()
 
 
 def free_port() -> int:

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Install swatch into ./.venv and run the whole test suite: serial pass (including the tests
+# that launch real mpiexec jobs), then an in-process 2-rank pass of the @pytest.mark.mpi tests.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/pip install -q -e '.[mpich,test]'
+.venv/bin/ruff check .
+export OMP_NUM_THREADS=1
+echo "== serial pass (pytest; multi-rank jobs launched with .venv/bin/mpiexec)"
+.venv/bin/python -m pytest -q tests
+echo "== 2-rank pass (mpiexec -n 2 pytest --with-mpi --only-mpi; rank 0 reports)"
+set +e
+.venv/bin/mpiexec -n 2 sh -c 'if [ "${PMI_RANK:-0}" = 0 ]; then
+    exec .venv/bin/python -m pytest -q --with-mpi --only-mpi -p no:cacheprovider tests
+  else
+    exec .venv/bin/python -m pytest -q --with-mpi --only-mpi -p no:cacheprovider tests >/dev/null
+  fi'
+rc=$?
+set -e
+if [ "$rc" -eq 5 ]; then
+  echo "2-rank pass collected no tests: failing (the MPI pass must not silently skip)" >&2
+  exit 1
+fi
+exit "$rc"
