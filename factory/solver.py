@@ -68,85 +68,116 @@ def pack_params(scene: Scene) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- kernels
-# The row kernels run with fastmath (no NaN/inf semantics, FMA contraction) so LLVM vectorises
-# the square roots; they contain no comparisons. NaN detection happens outside them, in
-# functions compiled without fastmath (`_stencil_forces` stretch scan, `_all_finite`).
-_FAST = dict(cache=True, nogil=True, error_model="numpy", fastmath={"nsz", "contract", "arcp", "nnan",
-                                                         "ninf"})
+# The kernels run with fastmath flags that let LLVM vectorise square roots, divisions and
+# reductions (reassociation, FMA contraction, reciprocal approximation of divisions is NOT
+# included: `arcp` only allows x / y -> x * (1 / y)). They deliberately leave out `nnan` and
+# `ninf`, so a NaN or inf still propagates into the sums the stability check reads.
+_FAST = dict(cache=True, nogil=True, error_model="numpy",
+             fastmath={"nsz", "contract", "arcp", "reassoc"})
 
 
 @nb.njit(**_FAST)
-def _stencil_springs(X, V, S, Lb, dr, dc, L, k, kd):
-    """Force on the first endpoint of every spring (r, c) -> (r+dr, c+dc) into S[:, r, c - c0];
-    spring lengths into Lb. Spring damping kd acts on the relative velocity along the spring.
+def _stencil_springs(X, V, S, dr, dc, L, k, kd, lbound):
+    """Force on the first endpoint of every spring (r, c) -> (r+dr, c+dc) into S[:, r, c - c0].
+
+    Spring damping kd acts on the relative velocity along the spring. Returns the number of
+    springs longer than `lbound` and the sum of all lengths (NaN if any state is NaN), so the
+    caller checks stability without a separate (unvectorisable) max scan.
     """
     R, C = X.shape[1], X.shape[2]
     c0 = max(0, -dc)
     n = C - abs(dc)
+    over = 0.0
+    lsum = 0.0
     for r in range(R - dr):
         r2 = r + dr
+        xa, ya, za = X[0, r, c0:c0 + n], X[1, r, c0:c0 + n], X[2, r, c0:c0 + n]
+        xb = X[0, r2, c0 + dc:c0 + dc + n]
+        yb = X[1, r2, c0 + dc:c0 + dc + n]
+        zb = X[2, r2, c0 + dc:c0 + dc + n]
+        sx, sy, sz = S[0, r, :n], S[1, r, :n], S[2, r, :n]
         if kd == 0.0:
             for c in range(n):
-                ca = c0 + c
-                cb = ca + dc
-                dx = X[0, r2, cb] - X[0, r, ca]
-                dy = X[1, r2, cb] - X[1, r, ca]
-                dz = X[2, r2, cb] - X[2, r, ca]
+                dx = xb[c] - xa[c]
+                dy = yb[c] - ya[c]
+                dz = zb[c] - za[c]
                 l = math.sqrt(dx * dx + dy * dy + dz * dz)
                 s = k * (1.0 - L / l)
-                S[0, r, c] = s * dx
-                S[1, r, c] = s * dy
-                S[2, r, c] = s * dz
-                Lb[r, c] = l
+                sx[c] = s * dx
+                sy[c] = s * dy
+                sz[c] = s * dz
+                over += 1.0 if l > lbound else 0.0
+                lsum += l
         else:
+            ua, va, wa = V[0, r, c0:c0 + n], V[1, r, c0:c0 + n], V[2, r, c0:c0 + n]
+            ub = V[0, r2, c0 + dc:c0 + dc + n]
+            vb = V[1, r2, c0 + dc:c0 + dc + n]
+            wb = V[2, r2, c0 + dc:c0 + dc + n]
             for c in range(n):
-                ca = c0 + c
-                cb = ca + dc
-                dx = X[0, r2, cb] - X[0, r, ca]
-                dy = X[1, r2, cb] - X[1, r, ca]
-                dz = X[2, r2, cb] - X[2, r, ca]
-                dvx = V[0, r2, cb] - V[0, r, ca]
-                dvy = V[1, r2, cb] - V[1, r, ca]
-                dvz = V[2, r2, cb] - V[2, r, ca]
+                dx = xb[c] - xa[c]
+                dy = yb[c] - ya[c]
+                dz = zb[c] - za[c]
                 l2 = dx * dx + dy * dy + dz * dz
                 l = math.sqrt(l2)
-                s = k * (1.0 - L / l) + kd * (dvx * dx + dvy * dy + dvz * dz) / l2
-                S[0, r, c] = s * dx
-                S[1, r, c] = s * dy
-                S[2, r, c] = s * dz
-                Lb[r, c] = l
+                s = k * (1.0 - L / l) + kd * ((ub[c] - ua[c]) * dx + (vb[c] - va[c]) * dy
+                                              + (wb[c] - wa[c]) * dz) / l2
+                sx[c] = s * dx
+                sy[c] = s * dy
+                sz[c] = s * dz
+                over += 1.0 if l > lbound else 0.0
+                lsum += l
+    return over, lsum
 
 
 @nb.njit(**_FAST)
 def _scatter(F, S, dr, dc):
-    """F[a] += S, F[b] -= S for the springs a=(r, c) -> b=(r+dr, c+dc) of one stencil."""
+    """F[a] += S, F[b] -= S for the springs a=(r, c) -> b=(r+dr, c+dc) of one stencil.
+
+    Row views (1-D contiguous slices) let LLVM vectorise; 3-D indexing here did not.
+    """
     R, C = F.shape[1], F.shape[2]
     c0 = max(0, -dc)
     n = C - abs(dc)
     for d in range(3):
         for r in range(R - dr):
+            fa = F[d, r, c0:c0 + n]
+            fb = F[d, r + dr, c0 + dc:c0 + dc + n]
+            b = S[d, r, :n]
             for c in range(n):
-                F[d, r, c0 + c] += S[d, r, c]
-        for r in range(R - dr):
+                fa[c] += b[c]
             for c in range(n):
-                F[d, r + dr, c0 + dc + c] -= S[d, r, c]
+                fb[c] -= b[c]
 
 
 @nb.njit(**_JIT)
-def _stencil_forces(X, V, F, S, Lb, dr, dc, L, k, kd):
-    """Add one stencil's spring forces to F; return the largest stretch |d| / L.
-
-    Compiled without fastmath so that a NaN length makes the returned stretch NaN.
-    """
-    _stencil_springs(X, V, S, Lb, dr, dc, L, k, kd)
+def _stencil_forces(X, V, F, S, dr, dc, L, k, kd, max_stretch):
+    """Add one stencil's spring forces to F; return its stability status (OK/NONFINITE/...)."""
+    over, lsum = _stencil_springs(X, V, S, dr, dc, L, k, kd, max_stretch * L)
     _scatter(F, S, dr, dc)
-    lmax = 0.0
-    for r in range(X.shape[1] - dr):
-        for c in range(X.shape[2] - abs(dc)):
-            l = Lb[r, c]
-            if not l <= lmax:  # also taken for NaN
-                lmax = l
-    return lmax / L
+    if not lsum == lsum or lsum == math.inf:
+        return NONFINITE
+    return OVERSTRETCHED if over > 0.0 else OK
+
+
+@nb.njit(**_JIT)
+def _max_stretch(X, h):
+    """Largest |d| / L over all springs (NaN if any length is NaN)."""
+    R, C = X.shape[1], X.shape[2]
+    best = 0.0
+    for dr, dc, f in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2.0)), (1, -1, math.sqrt(2.0)),
+                      (0, 2, 2.0), (2, 0, 2.0)):
+        L = f * h
+        for r in range(R - dr):
+            for c in range(max(0, -dc), C - max(dc, 0)):
+                dx = X[0, r + dr, c + dc] - X[0, r, c]
+                dy = X[1, r + dr, c + dc] - X[1, r, c]
+                dz = X[2, r + dr, c + dc] - X[2, r, c]
+                st = math.sqrt(dx * dx + dy * dy + dz * dz) / L
+                if st != st:
+                    return st
+                if st > best:
+                    best = st
+    return best
 
 
 @nb.njit(**_JIT)
@@ -160,38 +191,53 @@ def _wind_velocity(P, t, out):
         out[d] = P[WX + d] * g if mode > 0.0 else 0.0
 
 
-@nb.njit(**_JIT)
-def _accel_pre(X, V, P, t, A, S, Lb):
-    """a_pre = (springs + wind) / m + g into A; return the largest spring stretch.
+@nb.njit(**_FAST)
+def _add_wind_gravity(A, V, inv_m, drag, wx, wy, wz, gx, gy, gz):
+    """A <- (A + drag (w - V)) / m + g, row by row (vectorised)."""
+    R = A.shape[1]
+    for d in range(3):
+        wd = wx if d == 0 else (wy if d == 1 else wz)
+        g = gx if d == 0 else (gy if d == 1 else gz)
+        for r in range(R):
+            a = A[d, r]
+            v = V[d, r]
+            for c in range(a.shape[0]):
+                a[c] = (a[c] + drag * (wd - v[c])) * inv_m + g
 
-    S `(3, rows, cols)` and Lb `(rows, cols)` are scratch buffers.
+
+@nb.njit(**_JIT)
+def _accel_pre(X, V, P, t, A, S):
+    """a_pre = (springs + wind) / m + g into A; return the stability status.
+
+    S `(3, rows, cols)` is a scratch buffer. Status: OK, NONFINITE (a NaN/inf length) or
+    OVERSTRETCHED (a spring longer than max_stretch times its rest length).
     """
     A[:] = 0.0
     h = P[H]
     kd = P[KD]
-    s1 = _stencil_forces(X, V, A, S, Lb, 0, 1, h, P[K_STRUCT], kd)
-    s2 = _stencil_forces(X, V, A, S, Lb, 1, 0, h, P[K_STRUCT], kd)
-    smax = s1 if not s1 <= s2 else s2
-    if P[K_SHEAR] != 0.0 or kd != 0.0:
-        ls = h * math.sqrt(2.0)
-        for dc in (1, -1):
-            s3 = _stencil_forces(X, V, A, S, Lb, 1, dc, ls, P[K_SHEAR], kd)
-            smax = s3 if not s3 <= smax else smax
-    if P[K_BEND] != 0.0 or kd != 0.0:
-        _stencil_forces(X, V, A, S, Lb, 0, 2, 2.0 * h, P[K_BEND], kd)
-        _stencil_forces(X, V, A, S, Lb, 2, 0, 2.0 * h, P[K_BEND], kd)
+    ms = P[MAX_STRETCH]
+    status = OK
+    sq2 = math.sqrt(2.0)
+    for q in range(6):
+        if q < 2:
+            k, L = P[K_STRUCT], h
+        elif q < 4:
+            k, L = P[K_SHEAR], h * sq2
+        else:
+            k, L = P[K_BEND], 2.0 * h
+        dr = 0 if (q == 0 or q == 4) else (2 if q == 5 else 1)
+        dc = 1 if (q == 0 or q == 2) else (-1 if q == 3 else (2 if q == 4 else 0))
+        st = _stencil_forces(X, V, A, S, dr, dc, L, k, kd, ms)
+        if st == NONFINITE:
+            status = NONFINITE
+        elif st == OVERSTRETCHED and status == OK:
+            status = OVERSTRETCHED
     inv_m = 1.0 / P[MASS]
     w = np.empty(3)
     _wind_velocity(P, t, w)
     drag = P[WDRAG] if P[WIND] > 0.0 else 0.0
-    R, C = X.shape[1], X.shape[2]
-    for d in range(3):
-        g = P[GX + d]
-        wd = w[d]
-        for r in range(R):
-            for c in range(C):
-                A[d, r, c] = (A[d, r, c] + drag * (wd - V[d, r, c])) * inv_m + g
-    return smax
+    _add_wind_gravity(A, V, inv_m, drag, w[0], w[1], w[2], P[GX], P[GY], P[GZ])
+    return status
 
 
 @nb.njit(**_JIT)
@@ -285,18 +331,26 @@ def _collide(P, X, V, free):
                     V[d, r, c] -= mu * tang
 
 
+@nb.njit(**_FAST)
+def _euler(X, V, A, dt, damp):
+    """Semi-implicit Euler with global damping after a_pre: v += dt (a_pre - c v); x += dt v."""
+    for d in range(3):
+        for r in range(X.shape[1]):
+            x = X[d, r]
+            v = V[d, r]
+            a = A[d, r]
+            for c in range(x.shape[0]):
+                vn = v[c] + dt * (a[c] - damp * v[c])
+                v[c] = vn
+                x[c] += dt * vn
+
+
 @nb.njit(**_JIT)
 def _integrate(P, X, V, A, X0, pr, pc, free, t, Xb):
     """Advance one step from a_pre in A (global damping applied here) to time t + dt."""
-    dt = P[DT]
-    c = P[DAMP]
+    _euler(X, V, A, P[DT], P[DAMP])
     R, C = X.shape[1], X.shape[2]
-    for d in range(3):
-        for r in range(R):
-            for cc in range(C):
-                v = V[d, r, cc] + dt * (A[d, r, cc] - c * V[d, r, cc])
-                V[d, r, cc] = v
-                X[d, r, cc] += dt * v
+    dt = P[DT]
     _pin_state(P, X0, pr, pc, t + dt, X, V)
     if P[STRAIN] > 0.0:
         Xb[:] = X
@@ -326,16 +380,17 @@ def _run(P, X, V, X0, pr, pc, free, n_steps, save_every, OX, OV, OA):
     A = np.zeros_like(X)
     Xb = np.zeros_like(X)
     S = np.zeros_like(X)
-    Lb = np.zeros(X.shape[1:])
     dt = P[DT]
     f = 0
     for n in range(n_steps + 1):
         t = n * dt
-        smax = _accel_pre(X, V, P, t, A, S, Lb)
-        if not (_all_finite(X, V) and smax == smax):
-            return NONFINITE, n, smax
-        if smax > P[MAX_STRETCH]:
-            return OVERSTRETCHED, n, smax
+        status = _accel_pre(X, V, P, t, A, S)
+        # A non-finite position makes a structural spring length non-finite; a non-finite
+        # velocity reaches the positions one step later; the end state is checked in full.
+        if status == OK and n == n_steps and not _all_finite(X, V):
+            status = NONFINITE
+        if status != OK:
+            return status, n, _max_stretch(X, P[H])
         if n % save_every == 0:
             OX[f] = X
             OV[f] = V
@@ -396,7 +451,6 @@ class Physics:
         self._A = np.zeros((3, R, C))
         self._Xb = np.zeros((3, R, C))
         self._S = np.zeros((3, R, C))
-        self._Lb = np.zeros((R, C))
 
     def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions and velocities `(V, 3)` at t = 0 (pins at their script)."""
@@ -409,14 +463,13 @@ class Physics:
         """a_pre `(V, 3)` at an arbitrary state: exact labels anywhere (noise injection)."""
         R, C = self.scene.rows, self.scene.cols
         A = np.zeros((3, R, C))
-        _accel_pre(to_soa(x, R, C), to_soa(v, R, C), self.P, float(t), A, self._S, self._Lb)
+        _accel_pre(to_soa(x, R, C), to_soa(v, R, C), self.P, float(t), A, self._S)
         return from_soa(A)
 
     def max_stretch(self, x: np.ndarray) -> float:
         """Largest |d| / L over all springs at positions x."""
         R, C = self.scene.rows, self.scene.cols
-        X = to_soa(x, R, C)
-        return float(_accel_pre(X, np.zeros_like(X), self.P, 0.0, self._A, self._S, self._Lb))
+        return float(_max_stretch(to_soa(x, R, C), self.scene.spacing))
 
     def step(self, x: np.ndarray, v: np.ndarray, a_pre: np.ndarray, t: float
              ) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,282 @@
+"""`swatch generate CONFIG --out DIR`: many randomized scenes into sharded HDF5, on N ranks.
+
+Scene `i` is `sample_scene(config, seed, i)` and goes to shard `i // scenes_per_shard`, so the
+files do not depend on the ranks. Ranks take whole shards from a one-sided atomic counter
+(`swatch.mpi.WorkCounter`): a rank that finishes a shard takes the next, so none idles while
+another still has work. Progress is a second one-sided counter of scenes done that every rank
+bumps after each scene and rank 0 reads between its own scenes (rank 0 works too), then polls
+while a non-blocking barrier waits for the others; nobody blocks on progress.
+
+Rerunning resumes: a shard whose sidecar record matches this config and whose file has the
+recorded size and sha256 is skipped; missing or damaged shards are redone. Rank 0 writes
+`dataset.json` atomically at the end from the records gathered from every rank.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from factory import shards as sh
+from factory.config import ConfigError, DatasetConfig, load_config, sample_scene
+from swatch.mpi import WorkCounter, abort_on_error, rank_env_threads, world
+
+
+class Progress:
+    """Scenes done across ranks, shown by rank 0 as a tqdm bar without blocking anyone.
+
+    Other ranks post one small non-blocking message per scene (`isend`, completed at the end)
+    and a final `None`; rank 0, which also works, drains them with `Iprobe` between its own
+    scenes and, once its work is done, until every rank has said it is finished. All messages
+    share one tag, so MPI's non-overtaking order delivers a rank's counts before its `None`.
+    """
+
+    TAG = 23
+
+    def __init__(self, comm: MPI.Comm, total: int, enabled: bool, desc: str):
+        self.comm = comm.Dup()
+        self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
+        self.done, self.finished, self.bar, self._reqs = 0, 0, None, []
+        if self.rank == 0 and enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="scene", desc=desc, file=sys.stderr,
+                            dynamic_ncols=True, smoothing=0.05)
+
+    def add(self, n: int = 1) -> None:
+        if self.rank == 0:
+            self._count(n)
+            self.poll()
+        else:
+            self._reqs.append(self.comm.isend(n, dest=0, tag=self.TAG))
+
+    def _count(self, n: int) -> None:
+        self.done += n
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def poll(self) -> None:
+        """Rank 0: take every message that has arrived (counts, and ranks that finished)."""
+        st = MPI.Status()
+        while self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=self.TAG, status=st):
+            n = self.comm.recv(source=st.Get_source(), tag=self.TAG)
+            if n is None:
+                self.finished += 1
+            else:
+                self._count(n)
+
+    def finish(self) -> None:
+        """Collective: other ranks report done; rank 0 keeps the bar live until all have."""
+        if self.rank == 0:
+            while True:
+                self.poll()
+                if self.finished == self.size - 1:
+                    break
+                time.sleep(0.02)
+            if self.bar is not None:
+                self.bar.close()
+        else:
+            self._reqs.append(self.comm.isend(None, dest=0, tag=self.TAG))
+            MPI.Request.Waitall(self._reqs)
+        self.comm.Free()
+
+
+@dataclass
+class GenerateResult:
+    """What a run did (identical on every rank after the final broadcast)."""
+
+    path: Path
+    n_shards: int
+    built: int
+    skipped: int
+    accepted: int
+    rejected: int
+    simulated_scenes: int
+    wall: float
+    simulate_seconds: float
+    write_seconds: float
+    check_seconds: float
+    #: seconds each rank spent simulating and writing (its share of the work)
+    busy_per_rank: list[float]
+
+    @property
+    def scenes_per_second(self) -> float:
+        return self.simulated_scenes / self.wall if self.wall > 0 else float("nan")
+
+    @property
+    def write_fraction(self) -> float:
+        busy = self.simulate_seconds + self.write_seconds
+        return self.write_seconds / busy if busy > 0 else 0.0
+
+
+def _prepare(out: Path, config: DatasetConfig, overwrite: bool) -> str | None:
+    """Rank 0: make the directory, refuse a foreign dataset, clear dead temporaries."""
+    out.mkdir(parents=True, exist_ok=True)
+    meta = out / sh.META_NAME
+    if meta.exists():
+        try:
+            old = json.loads(meta.read_text())
+        except ValueError:
+            old = {}
+        if old.get("config_sha256") != sh.config_sha256(config):
+            if not overwrite:
+                return (f"{out} already holds dataset {old.get('name')!r} generated from a "
+                        f"different config (or seed / scene count); use another --out, or "
+                        f"--overwrite to regenerate it from this config")
+            meta.unlink()
+    for tmp in out.glob(".shard-*.tmp"):
+        tmp.unlink(missing_ok=True)  # a killed run's unfinished shard
+    if overwrite:  # shards past the end of this config belong to the old dataset
+        for p in list(out.glob("shard-*.h5")) + list(out.glob("shard-*.json")):
+            try:
+                n = int(p.stem.split("-")[1])
+            except (IndexError, ValueError):
+                continue
+            if n >= config.n_shards:
+                p.unlink()
+    return None
+
+
+def shard_order(config: DatasetConfig) -> list[int]:
+    """Shards by decreasing estimated cost (vertices x steps), the order they are handed out.
+
+    Largest-first dynamic handout keeps the tail short when scene sizes vary 30-fold; the
+    order only changes who computes what, never what is written.
+    """
+    cost = [0] * config.n_shards
+    for i in range(config.n_scenes):
+        s = sample_scene(config, config.seed, i)
+        cost[config.shard_of(i)] += s.rows * s.cols * s.n_steps
+    return sorted(range(config.n_shards), key=lambda k: (-cost[k], k))
+
+
+def generate(config: DatasetConfig, out: str | Path, comm: MPI.Comm, *, progress: bool = True,
+             overwrite: bool = False) -> GenerateResult:
+    """Generate (or resume) the dataset of `config` into `out` on all ranks of `comm`."""
+    out = Path(out)
+    rank = comm.Get_rank()
+    t_start = time.perf_counter()
+    err = _prepare(out, config, overwrite) if rank == 0 else None
+    err = comm.bcast(err, root=0)
+    if err:
+        raise sh.DatasetError(err)
+
+    times = sh.ShardTimes()
+    check = 0.0
+    records, built, skipped, n_sim = [], 0, 0, 0
+    progress_ = Progress(comm, config.n_scenes, progress, config.name)
+    work = WorkCounter(comm, config.n_shards)  # swatch.mpi.dynamic_items' handout, unrolled
+
+    def on_scene(_index: int) -> None:
+        progress_.add(1)
+
+    order = shard_order(config)
+    while (k := work.next()) < config.n_shards:
+        shard = order[k]
+        t0 = time.perf_counter()
+        rec = sh.completed_shard(out, config, shard)
+        check += time.perf_counter() - t0
+        n = len(config.shard_range(shard))
+        if rec is not None:
+            skipped += 1
+            progress_.add(n)
+        else:
+            scenes = [sample_scene(config, config.seed, i) for i in config.shard_range(shard)]
+            rec = sh.build_shard(out, config, shard, scenes, times, on_scene)
+            built += 1
+            n_sim += n
+        records.append(rec)
+    # the tail: rank 0 keeps its bar live while the others finish (dynamic_items would block
+    # rank 0 in the counter's closing barrier instead)
+    progress_.finish()
+    work.free()
+
+    stats = (built, skipped, n_sim, times.simulate, times.write, check)
+    gathered = comm.gather((records, stats), root=0)
+    summary = None
+    if rank == 0:
+        meta = sh.dataset_meta(config, [r for recs, _ in gathered for r in recs])
+        sh.write_json_atomic(out / sh.META_NAME, meta)
+        tot = np.sum([st for _, st in gathered], axis=0)
+        summary = dict(n_shards=config.n_shards, built=int(tot[0]), skipped=int(tot[1]),
+                       simulated_scenes=int(tot[2]), simulate_seconds=float(tot[3]),
+                       write_seconds=float(tot[4]), check_seconds=float(tot[5]),
+                       busy_per_rank=[float(st[3] + st[4]) for _, st in gathered],
+                       accepted=meta["counts"]["accepted"],
+                       rejected=meta["counts"]["rejected"])
+    summary = comm.bcast(summary, root=0)
+    wall = comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX)
+    return GenerateResult(path=out, wall=wall, **summary)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="swatch generate",
+        description="Simulate a dataset config's randomized cloth scenes into sharded HDF5 "
+                    "(DIR/shard-00000.h5, ... + DIR/dataset.json). Runs serially or under "
+                    "`mpiexec -n N`; the files are identical for any N. Rerunning the same "
+                    "command resumes: intact shards are skipped, missing or damaged ones redone.",
+        epilog="example: mpiexec -n 2 swatch generate jobs/tiny.toml --out data/tiny")
+    p.add_argument("config", help="dataset config (TOML), e.g. jobs/tiny.toml")
+    p.add_argument("--out", required=True, metavar="DIR", help="output dataset directory")
+    p.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    p.add_argument("--scenes", type=int, default=None, metavar="N",
+                   help="override the config's n_scenes")
+    p.add_argument("--scenes-per-shard", type=int, default=None, metavar="K",
+                   help="override the config's scenes_per_shard")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a dataset in DIR that was generated from a different config")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    return p
+
+
+def effective_config(path: str, seed: int | None, scenes: int | None,
+                     per_shard: int | None) -> DatasetConfig:
+    """The config file with the command line's overrides applied (and re-validated)."""
+    cfg = load_config(path)
+    over = {k: v for k, v in (("seed", seed), ("n_scenes", scenes),
+                              ("scenes_per_shard", per_shard)) if v is not None}
+    return cfg.replace(**over) if over else cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    rank_env_threads()
+    comm = world()
+    rank = comm.Get_rank()
+    with abort_on_error(comm):
+        try:
+            cfg = effective_config(args.config, args.seed, args.scenes, args.scenes_per_shard)
+            res = generate(cfg, args.out, comm, progress=not args.no_progress,
+                           overwrite=args.overwrite)
+        except (ConfigError, sh.DatasetError) as e:  # same on every rank: no abort needed
+            if rank == 0:
+                print(f"swatch generate: error: {e}", file=sys.stderr)
+            return 2
+        if rank == 0:
+            if args.json:
+                d = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(res).items()}
+                d.update(scenes_per_second=res.scenes_per_second,
+                         write_fraction=res.write_fraction, ranks=comm.Get_size())
+                print(json.dumps(d, sort_keys=True))
+            else:
+                print(f"{res.path}: {res.n_shards} shards ({res.built} written, {res.skipped} "
+                      f"already complete), {res.accepted} scenes accepted, {res.rejected} "
+                      f"rejected")
+                if res.simulated_scenes:
+                    print(f"{res.simulated_scenes} scenes in {res.wall:.2f} s on "
+                          f"{comm.Get_size()} rank(s): {res.scenes_per_second:.2f} scenes/s, "
+                          f"{100 * res.write_fraction:.1f}% of busy time writing HDF5")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

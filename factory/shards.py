@@ -1,0 +1,417 @@
+"""Sharded HDF5 datasets: write one shard, read scenes back, verify against dataset.json.
+
+Layout (DESIGN, "Shards"): `<dataset>/shard-00000.h5, ...` and `<dataset>/dataset.json`. Scene
+`i` lives in shard `i // scenes_per_shard` as the group `/scenes/<i:06d>` with `x`, `v`, `a_pre`
+float32 `(frames, V, 3)`, `rest` float32 `(V, 3)`, `pinned` bool `(V,)`, every Scene parameter
+as an attribute plus `scene_json`. Root attributes: `format_version`, `config` (JSON), `shard`,
+`first`, `stop`, `rejected` (JSON list).
+
+Shards are byte-identical whatever rank wrote them: fixed HDF5 format bounds (`libver`), no
+object timestamps (`track_times=False`), creation order tracked, fixed chunk shapes (a function of
+the array shape only) and fixed filters (shuffle + gzip level 1). A shard is written under a
+temporary name, hashed, renamed, and only then gets its sidecar record `shard-00000.json`, so
+after a kill every shard with a matching sidecar is known complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from factory.config import FORMAT_VERSION, DatasetConfig, load_config
+from factory.scene import Scene
+from factory.solver import Physics, SolverError, simulate
+
+LIBVER = ("v110", "v110")
+GZIP_LEVEL = 1  # shuffled float32 physics compresses ~20% at any level; level 1 is 3x faster
+CHUNK_BYTES = 1 << 16
+META_NAME = "dataset.json"
+
+
+class DatasetError(RuntimeError):
+    """A dataset directory is missing, incomplete or inconsistent; says which file and why."""
+
+
+def shard_name(shard: int) -> str:
+    return f"shard-{shard:05d}.h5"
+
+
+def sidecar_name(shard: int) -> str:
+    return f"shard-{shard:05d}.json"
+
+
+def scene_key(index: int) -> str:
+    return f"{index:06d}"
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def config_json(config: DatasetConfig) -> str:
+    """Canonical JSON of a config: what shards embed and what `config_sha256` hashes."""
+    return json.dumps(config.to_dict(), sort_keys=True)
+
+
+def config_sha256(config: DatasetConfig) -> str:
+    return hashlib.sha256(f"{FORMAT_VERSION}\n{config_json(config)}".encode()).hexdigest()
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    """Write JSON under a temporary name in the same directory, then rename over `path`."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, sort_keys=True)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------- scene data
+@dataclass(frozen=True)
+class SceneData:
+    """One stored scene: saved states float32 `(frames, V, 3)`, rest layout, pin mask."""
+
+    index: int
+    scene: Scene
+    x: np.ndarray
+    v: np.ndarray
+    a_pre: np.ndarray
+    rest: np.ndarray
+    pinned: np.ndarray
+    #: the largest spring stretch |d|/L the ground truth reaches (DESIGN's stable_steps bound)
+    gt_max_stretch: float = float("nan")
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.x.shape[0])
+
+    @property
+    def times(self) -> np.ndarray:
+        """Simulated time of every frame, seconds."""
+        return np.arange(self.n_frames) * self.scene.save_every * self.scene.dt
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    """A shard's entry in dataset.json: scene range `[first, stop)` and accepted scenes."""
+
+    name: str
+    first: int
+    stop: int
+    sha256: str
+    scenes: tuple[int, ...]
+    size: int = 0
+    rejected: tuple[int, ...] = field(default=())
+
+    @classmethod
+    def from_record(cls, r: dict) -> ShardInfo:
+        return cls(r["name"], int(r["first"]), int(r["stop"]), r["sha256"],
+                   tuple(int(i) for i in r["scenes"]), int(r.get("size", 0)),
+                   tuple(int(q["index"]) for q in r.get("rejected", [])))
+
+
+# ---------------------------------------------------------------------------- writing
+def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
+    """Whole frames per chunk, about CHUNK_BYTES of float32: a function of the shape only."""
+    per_frame = int(np.prod(shape[1:])) * 4
+    return (max(1, min(shape[0], CHUNK_BYTES // max(per_frame, 1))), *shape[1:])
+
+
+def _put(group: h5py.Group, name: str, data: np.ndarray) -> None:
+    kw: dict[str, Any] = {"track_times": False}
+    if data.ndim == 3 and data.size:
+        kw.update(chunks=_chunks(data.shape), compression="gzip",
+                  compression_opts=GZIP_LEVEL, shuffle=True)
+    group.create_dataset(name, data=data, **kw)
+
+
+def _write_scene(scenes: h5py.Group, traj, gt_max: float) -> None:
+    s = traj.scene
+    g = scenes.create_group(scene_key(s.index), track_order=True)
+    for name in ("x", "v", "a_pre"):
+        _put(g, name, np.ascontiguousarray(getattr(traj, name), dtype=np.float32))
+    _put(g, "rest", np.ascontiguousarray(traj.rest, dtype=np.float32))
+    _put(g, "pinned", np.ascontiguousarray(traj.pinned, dtype=bool))
+    for k, v in s.to_dict().items():
+        g.attrs[k] = np.asarray(v, dtype=np.float64) if isinstance(v, list) else v
+    g.attrs["scene_json"] = s.to_json()
+    g.attrs["gt_max_stretch"] = float(gt_max)
+
+
+def ground_truth_max_stretch(traj) -> float:
+    """Largest spring stretch over all saved frames (float64 states, before the cast)."""
+    ph = Physics(traj.scene)
+    return max(ph.max_stretch(x) for x in traj.x)
+
+
+@dataclass
+class ShardTimes:
+    simulate: float = 0.0
+    write: float = 0.0
+
+
+def build_shard(out_dir: str | Path, config: DatasetConfig, shard: int, scenes: list[Scene],
+                times: ShardTimes | None = None, on_scene=None) -> dict:
+    """Simulate `scenes` (in index order) into `shard-<shard>.h5`; return its sidecar record.
+
+    Unstable scenes (`SolverError`) are recorded under `rejected` with the reason and left
+    out of the file. The shard is written under a temporary name, renamed when complete, and
+    then its sidecar `shard-<shard>.json` is written (atomically).
+    """
+    out_dir = Path(out_dir)
+    times = times if times is not None else ShardTimes()
+    first, stop = config.shard_range(shard).start, config.shard_range(shard).stop
+    final = out_dir / shard_name(shard)
+    tmp = out_dir / f".{shard_name(shard)}.{os.getpid()}.tmp"
+    accepted, rejected = [], []
+    t0 = time.perf_counter()
+    f = h5py.File(tmp, "w", libver=LIBVER, track_order=True)
+    try:
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["config"] = config_json(config)
+        f.attrs["shard"] = shard
+        f.attrs["first"] = first
+        f.attrs["stop"] = stop
+        grp = f.create_group("scenes", track_order=True)
+        times.write += time.perf_counter() - t0
+        for s in scenes:
+            t0 = time.perf_counter()
+            try:
+                traj = simulate(s)
+                gt_max = ground_truth_max_stretch(traj)
+            except SolverError as e:
+                rejected.append({"index": s.index, "shard": shard, "step": int(e.step),
+                                 "reason": e.reason})
+                traj = None
+            t1 = time.perf_counter()
+            times.simulate += t1 - t0
+            if traj is not None:
+                _write_scene(grp, traj, gt_max)
+                accepted.append(s.index)
+                times.write += time.perf_counter() - t1
+            if on_scene is not None:
+                on_scene(s.index)
+        t0 = time.perf_counter()
+        f.attrs["rejected"] = json.dumps(rejected, sort_keys=True)
+        f.close()
+        f = None
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        digest = sha256_file(tmp)
+        size = tmp.stat().st_size
+        os.replace(tmp, final)
+        record = {"name": final.name, "shard": shard, "first": first, "stop": stop,
+                  "sha256": digest, "size": size, "scenes": accepted, "rejected": rejected,
+                  "config_sha256": config_sha256(config)}
+        write_json_atomic(out_dir / sidecar_name(shard), record)
+        times.write += time.perf_counter() - t0
+        return record
+    finally:
+        if f is not None:
+            f.close()
+        if tmp.exists():
+            tmp.unlink()
+
+
+def completed_shard(out_dir: str | Path, config: DatasetConfig, shard: int) -> dict | None:
+    """The sidecar record of a shard already complete and intact, or None if it must be redone.
+
+    Complete means: the sidecar exists, was written for this very config, and the shard file
+    has the recorded size and sha256 (so truncated, altered or missing shards are redone).
+    """
+    out_dir = Path(out_dir)
+    side = out_dir / sidecar_name(shard)
+    path = out_dir / shard_name(shard)
+    try:
+        rec = json.loads(side.read_text())
+    except (OSError, ValueError):
+        return None
+    r = config.shard_range(shard)
+    if (not isinstance(rec, dict) or rec.get("config_sha256") != config_sha256(config)
+            or rec.get("first") != r.start or rec.get("stop") != r.stop):
+        return None
+    try:
+        if path.stat().st_size != rec.get("size"):
+            return None
+    except OSError:
+        return None
+    return rec if sha256_file(path) == rec.get("sha256") else None
+
+
+def dataset_meta(config: DatasetConfig, records: Iterable[dict]) -> dict:
+    """The dataset.json document: no timestamps or rank-dependent fields (byte-identical)."""
+    recs = sorted(records, key=lambda r: r["shard"])
+    if [r["shard"] for r in recs] != list(range(config.n_shards)):
+        raise RuntimeError(f"expected records for shards 0..{config.n_shards - 1}, got "
+                           f"{[r['shard'] for r in recs]}")
+    shards = [{k: r[k] for k in ("name", "first", "stop", "sha256", "size", "scenes")}
+              | {"rejected": [q["index"] for q in r["rejected"]]} for r in recs]
+    rejected = [q for r in recs for q in r["rejected"]]
+    n_acc = sum(len(r["scenes"]) for r in recs)
+    return {"format_version": FORMAT_VERSION, "name": config.name, "seed": config.seed,
+            "n_scenes": config.n_scenes, "scenes_per_shard": config.scenes_per_shard,
+            "config": config.to_dict(), "config_sha256": config_sha256(config),
+            "shards": shards, "rejected": rejected,
+            "counts": {"scenes": config.n_scenes, "accepted": n_acc,
+                       "rejected": len(rejected), "shards": len(shards)}}
+
+
+def write_dummy_dataset(path: str | Path, scenes: list[Scene], scenes_per_shard: int = 2,
+                        name: str = "dummy") -> Dataset:
+    """Simulate the given (small) scenes with the real solver into a real dataset at `path`.
+
+    Scene k of the list becomes scene index k (its `index` field is set to k), so later
+    stages' tests can build datasets from hand-picked scenes. Serial; unstable scenes are
+    rejected exactly as in `swatch generate`.
+    """
+    if not scenes:
+        raise ValueError("write_dummy_dataset needs at least one scene")
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    seed = scenes[0].seed
+    config = load_config({"name": name, "seed": seed, "n_scenes": len(scenes),
+                          "scenes_per_shard": scenes_per_shard})
+    scenes = [s.replace(index=k) for k, s in enumerate(scenes)]
+    records = [build_shard(path, config, sh, [scenes[i] for i in config.shard_range(sh)])
+               for sh in range(config.n_shards)]
+    meta = dataset_meta(config, records)
+    meta["source"] = "write_dummy_dataset"
+    write_json_atomic(path / META_NAME, meta)
+    return Dataset(path)
+
+
+# ---------------------------------------------------------------------------- reading
+def _read_scene_group(g: h5py.Group, index: int) -> SceneData:
+    scene = Scene.from_json(g.attrs["scene_json"])
+    return SceneData(index=index, scene=scene, x=g["x"][()], v=g["v"][()],
+                     a_pre=g["a_pre"][()], rest=g["rest"][()],
+                     pinned=np.asarray(g["pinned"][()], dtype=bool),
+                     gt_max_stretch=float(g.attrs.get("gt_max_stretch", np.nan)))
+
+
+class Dataset:
+    """A generated dataset directory: metadata, config, shard list, scene reader, verifier."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        meta_path = self.path / META_NAME
+        try:
+            self.meta: dict = json.loads(meta_path.read_text())
+        except FileNotFoundError:
+            raise DatasetError(f"{meta_path}: not found (not a dataset, or its generation "
+                               f"has not finished: rerun `swatch generate` to resume)") from None
+        except ValueError as e:
+            raise DatasetError(f"{meta_path}: not valid JSON: {e}") from None
+        if self.meta.get("format_version") != FORMAT_VERSION:
+            raise DatasetError(f"{meta_path}: format_version {self.meta.get('format_version')!r}"
+                               f" is not the supported {FORMAT_VERSION}")
+        self.config: DatasetConfig = load_config(self.meta["config"])
+        self.shards: list[ShardInfo] = [ShardInfo(s["name"], s["first"], s["stop"],
+                                                  s["sha256"], tuple(s["scenes"]),
+                                                  s.get("size", 0), tuple(s.get("rejected", ())))
+                                        for s in self.meta["shards"]]
+        self.scene_indices: list[int] = sorted(i for s in self.shards for i in s.scenes)
+        self._accepted = set(self.scene_indices)
+        self.rejected: dict[int, str] = {int(r["index"]): r["reason"]
+                                         for r in self.meta.get("rejected", [])}
+
+    def __len__(self) -> int:
+        return len(self.scene_indices)
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.path)!r}: {len(self)} scenes in {len(self.shards)} shards)"
+
+    def shard_of(self, index: int) -> ShardInfo:
+        return self.shards[index // self.config.scenes_per_shard]
+
+    def read_scene(self, index: int) -> SceneData:
+        """Scene `index` (KeyError naming why if it was rejected or is out of range)."""
+        if index not in self._accepted:
+            if index in self.rejected:
+                raise KeyError(f"scene {index} was rejected: {self.rejected[index]}")
+            raise KeyError(f"scene {index} is not in {self.path} "
+                           f"(0..{self.config.n_scenes - 1})")
+        info = self.shard_of(index)
+        with h5py.File(self.path / info.name, "r") as f:
+            return _read_scene_group(f["scenes"][scene_key(index)], index)
+
+    def iter_shard(self, name: str) -> Iterator[SceneData]:
+        """The accepted scenes of one shard, in index order (one open file)."""
+        info = next((s for s in self.shards if s.name == name), None)
+        if info is None:
+            raise KeyError(f"no shard {name!r} in {self.path}")
+        with h5py.File(self.path / info.name, "r") as f:
+            for i in info.scenes:
+                yield _read_scene_group(f["scenes"][scene_key(i)], i)
+
+    def __iter__(self) -> Iterator[SceneData]:
+        for s in self.shards:
+            yield from self.iter_shard(s.name)
+
+    def verify(self, deep: bool = False, names: Iterable[str] | None = None) -> list[str]:
+        """Problems found, one line per bad shard (empty when every shard is intact).
+
+        Each shard must exist with the recorded size (else "missing" / "truncated") and
+        sha256 (else "altered"). `deep` also opens it and checks its groups and shapes.
+        """
+        wanted = None if names is None else set(names)
+        problems = []
+        for info in self.shards:
+            if wanted is not None and info.name not in wanted:
+                continue
+            p = verify_shard(self.path, info, self.config, deep=deep)
+            if p:
+                problems.append(p)
+        return problems
+
+
+def verify_shard(root: Path, info: ShardInfo, config: DatasetConfig, deep: bool = False
+                 ) -> str | None:
+    """One problem line for a shard, or None when it matches dataset.json."""
+    path = Path(root) / info.name
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        return f"{info.name}: missing"
+    if info.size and size < info.size:
+        return f"{info.name}: truncated ({size} of {info.size} bytes)"
+    if info.size and size > info.size:
+        return f"{info.name}: altered (size {size}, expected {info.size} bytes)"
+    digest = sha256_file(path)
+    if digest != info.sha256:
+        return f"{info.name}: altered (sha256 {digest[:12]}..., expected {info.sha256[:12]}...)"
+    if deep:
+        try:
+            with h5py.File(path, "r") as f:
+                keys = sorted(f["scenes"].keys())
+                want = [scene_key(i) for i in info.scenes]
+                if keys != want:
+                    return f"{info.name}: holds scenes {keys}, dataset.json lists {want}"
+                for k in keys:
+                    g = f["scenes"][k]
+                    s = Scene.from_json(g.attrs["scene_json"])
+                    shape = (s.n_frames, s.n_vertices, 3)
+                    for n in ("x", "v", "a_pre"):
+                        if g[n].shape != shape or g[n].dtype != np.float32:
+                            return f"{info.name}: /scenes/{k}/{n} is {g[n].shape} " \
+                                   f"{g[n].dtype}, expected {shape} float32"
+                        g[n][()]
+        except (OSError, KeyError, ValueError) as e:
+            return f"{info.name}: unreadable ({e})"
+    return None

@@ -1,0 +1,184 @@
+"""Dataset configs: validation names the key; sampling is deterministic, valid and realistic."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from factory import cloth
+from factory.config import (
+    ConfigError,
+    DatasetConfig,
+    k_stable_max,
+    load_config,
+    sample_scene,
+    weight_strain_of,
+)
+from factory.scene import sample_scene as scene_sample_scene
+from factory.solver import Physics, simulate
+
+JOBS = Path(__file__).resolve().parents[1] / "jobs"
+
+
+@pytest.fixture(scope="module")
+def train() -> DatasetConfig:
+    return load_config(JOBS / "train.toml")
+
+
+@pytest.mark.parametrize("name", ["tiny", "train", "heldout"])
+def test_shipped_configs_load_and_round_trip(name):
+    cfg = load_config(JOBS / f"{name}.toml")
+    assert cfg.name == name
+    assert load_config(cfg.to_dict()) == cfg
+    assert dict(cfg.split) == {"train": cfg.split.train, "val": cfg.split.val,
+                               "test": cfg.split.test}
+    assert abs(sum(cfg.split.values()) - 1) < 1e-12
+
+
+def test_train_config_is_realistic(train):
+    assert 100 <= train.n_scenes <= 10_000
+    assert train.grid.rows.lo <= 8 and train.grid.rows.hi >= 48
+    sizes = {(s.rows, s.cols) for s in (sample_scene(train, train.seed, i) for i in range(64))}
+    assert sum(r != c for r, c in sizes) > len(sizes) // 2  # mostly non-square
+
+
+def test_sampling_is_a_pure_function_of_config_seed_index(train):
+    a = [sample_scene(train, 7, i) for i in (5, 0, 3)]
+    b = [sample_scene(train, 7, i) for i in (0, 3, 5)]
+    assert a[0] == b[2] and a[1] == b[0] and a[2] == b[1]
+    assert sample_scene(train, 7, 1) != sample_scene(train, 7, 2)
+    assert sample_scene(train, 7, 1) != sample_scene(train, 8, 1)
+    assert scene_sample_scene(train, 7, 3) == a[2]
+    # choice order in the file does not matter
+    d = train.to_dict()
+    d["pin"]["modes"] = dict(reversed(list(d["pin"]["modes"].items())))
+    assert sample_scene(load_config(d), 7, 3) == a[2]
+
+
+def test_changing_one_range_changes_only_that_parameter(train):
+    other = train.replace(wind={"speed": [10.0, 12.0]})
+    for i in range(20):
+        s, t = sample_scene(train, 0, i), sample_scene(other, 0, i)
+        assert (s.rows, s.cols, s.spacing, s.mass, s.k_struct, s.pin) == \
+               (t.rows, t.cols, t.spacing, t.mass, t.k_struct, t.pin)
+
+
+def test_sampled_scenes_are_valid_and_inside_the_ranges(train):
+    seen_pins, seen_wind, seen_orient = set(), set(), set()
+    for i in range(300):
+        s = sample_scene(train, train.seed, i)
+        s.validate()
+        assert s.dt <= s.dt_limit()
+        assert train.grid.rows.lo <= s.rows <= train.grid.rows.hi
+        assert train.grid.cols.lo <= s.cols <= train.grid.cols.hi
+        assert s.seed == train.seed and s.index == i
+        seen_pins.add(s.pin)
+        seen_wind.add(s.wind)
+        seen_orient.add(s.orientation)
+        x0 = cloth.initial_positions(s)
+        if s.pin == "none":
+            assert s.ground, "an unpinned cloth needs the ground"
+        if s.ground:
+            assert x0[:, 2].min() > s.ground_height
+        if s.sphere:
+            d = np.linalg.norm(x0 - np.array(s.sphere_center), axis=1)
+            assert d.min() > s.sphere_radius, "a sphere must not start inside the cloth"
+            assert s.sphere_center[2] - s.sphere_radius >= s.ground_height - 1e-12 or \
+                not s.ground
+        if s.pin == "handle":
+            assert s.handle_amplitude > 0 and s.handle_frequency > 0
+            assert abs(np.linalg.norm(s.handle_axis) - 1) < 1e-12
+        # stiffness from the target weight strain, or the stable cap
+        ws = weight_strain_of(s)
+        cap = train.material.stability_margin * k_stable_max(
+            s.mass, s.dt, s.k_shear / s.k_struct, s.k_bend / s.k_struct)
+        if s.k_struct < cap * (1 - 1e-9):
+            assert train.material.weight_strain.lo - 1e-12 <= ws <= \
+                train.material.weight_strain.hi + 1e-12
+        else:
+            assert ws > train.material.weight_strain.lo and s.strain_limit > 0
+    assert seen_pins == {"two_corners", "one_corner", "top_edge", "handle", "none"}
+    assert seen_wind == {"off", "constant", "gusty"}
+    assert seen_orient == {"horizontal", "vertical", "tilted"}
+
+
+@pytest.mark.parametrize("pin", ["top_edge", "two_corners"])
+def test_hanging_cloth_stretches_a_few_percent_as_targeted(pin):
+    """Physics check of the stiffness rule: a settled hanging cloth's top springs strain by
+    about the drawn target (no strain limit, so the springs alone hold the weight)."""
+    cfg = load_config({
+        "name": "t", "n_scenes": 4, "grid": {"rows": 10, "cols": 10, "spacing": 0.03},
+        "material": {"weight_strain": 0.03, "strain_limit": 0.0, "damping": 4.0,
+                     "spring_damping": 0.0},
+        "pin": {"modes": [pin]}, "wind": {"modes": ["off"]},
+        "orientation": {"modes": ["vertical"], "perturbation": 0.0},
+        "sphere": {"probability": 0.0}, "ground": {"probability": 0.0},
+        "time": {"n_steps": 3000, "save_every": 3000}})
+    s = sample_scene(cfg, 0, 0)
+    assert abs(weight_strain_of(s) - 0.03) < 1e-12  # below the stability cap
+    strain = Physics(s).max_stretch(simulate(s).x[-1]) - 1
+    assert 0.015 < strain < 0.06, strain
+
+
+def _err(d: dict) -> str:
+    base = {"name": "x", "n_scenes": 2}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            base.setdefault(k, {}).update(v)
+        else:
+            base[k] = v
+    with pytest.raises(ConfigError) as e:
+        load_config(base)
+    return str(e.value)
+
+
+@pytest.mark.parametrize("bad, key", [
+    ({"colour": 3}, "colour"),
+    ({"grid": {"rowz": [8, 9]}}, "grid.rowz"),
+    ({"grid": {"rows": "8"}}, "grid.rows"),
+    ({"grid": {"rows": [8.5, 9]}}, "grid.rows"),
+    ({"grid": {"rows": [14, 8]}}, "grid.rows"),
+    ({"grid": {"rows": [2, 8]}}, "grid.rows"),
+    ({"grid": {"spacing": 0.0}}, "grid.spacing"),
+    ({"grid": {"spacing": [0.01, 0.02, 0.03]}}, "grid.spacing"),
+    ({"material": {"weight_strain": [0.0, 0.05]}}, "material.weight_strain"),
+    ({"material": {"damping": [0.5, 5000.0]}}, "material.damping"),
+    ({"material": {"max_stretch": 1.05, "strain_limit": 0.1}}, "material.max_stretch"),
+    ({"pin": {"modes": ["two_corners", "three_corners"]}}, "pin.modes"),
+    ({"pin": {"modes": {"none": -1}}}, "pin.modes.none"),
+    ({"wind": {"modes": {"off": 0}}}, "wind.modes"),
+    ({"sphere": {"probability": 1.5}}, "sphere.probability"),
+    ({"sphere": 3}, "sphere"),
+    ({"split": {"train": 0.9}}, "split"),
+    ({"time": {"save_every": 500, "n_steps": 100}}, "time.save_every"),
+    ({"time": {"n_steps": True}}, "time.n_steps"),
+    ({"n_scenes": 0}, "n_scenes"),
+    ({"scenes_per_shard": 1.5}, "scenes_per_shard"),
+    ({"name": "a/b"}, "name"),
+])
+def test_config_errors_name_the_key(bad, key):
+    msg = _err(bad)
+    assert msg.startswith(f"config: {key}:"), msg
+
+
+def test_missing_required_key_and_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="n_scenes: required"):
+        load_config({"name": "x"})
+    p = tmp_path / "c.toml"
+    p.write_text('name = "x"\nn_scenes = 2\n[grid]\nrows = [8, 4]\n')
+    with pytest.raises(ConfigError, match=r"c\.toml: grid\.rows: empty range"):
+        load_config(p)
+    p.write_text('name = "x"\nn_scenes = = 2\n')
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(p)
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_shard_mapping():
+    cfg = load_config({"name": "x", "n_scenes": 7, "scenes_per_shard": 3})
+    assert cfg.n_shards == 3
+    assert [list(cfg.shard_range(k)) for k in range(3)] == [[0, 1, 2], [3, 4, 5], [6]]
+    assert all(cfg.shard_of(i) == i // 3 for i in range(7))
