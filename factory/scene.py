@@ -149,6 +149,15 @@ class Scene:
             bad("strain_iterations", "must be a non-negative integer")
         if not self.max_stretch > 1:
             bad("max_stretch", "must be > 1 (a multiple of the rest length)")
+        if self.ground:
+            # A cloth that starts below the ground would be flattened onto it in one step:
+            # coincident vertices, zero-length springs, NaN. Refuse it up front.
+            from factory.cloth import initial_positions
+
+            zmin = float(initial_positions(self)[:, 2].min())
+            if zmin < self.ground_height:
+                bad("ground_height", f"the cloth starts below the ground (lowest vertex at "
+                    f"z={zmin:.4g}); place the ground below the cloth")
         lim = self.dt_limit()
         if self.dt > lim:
             raise SceneError(

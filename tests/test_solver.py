@@ -183,3 +183,9 @@ def test_scene_json_round_trip():
     assert Scene.from_json(s.to_json()) == s
     with pytest.raises(SceneError, match="bogus"):
         Scene.from_dict({**s.to_dict(), "bogus": 1})
+
+
+def test_cloth_starting_below_the_ground_is_refused():
+    scene = Scene(rows=8, cols=8, orientation="vertical", ground=True, ground_height=-0.05)
+    with pytest.raises(SceneError, match="ground_height"):
+        Physics(scene)

@@ -1,0 +1,250 @@
+"""Learned stepping: a model in the simulation loop, compared step by step with the physics.
+
+A rollout starts from a ground-truth state (frame `start_frame` of a scene), asks the model for
+its target at the current state, converts it to the `a_pre` the solver integrates (so the
+global damping `- c v` is applied analytically by `Physics.step`), and lets the solver advance:
+pinned vertices follow their script, strain limiting and colliders act as in the ground truth.
+With `boundary_layers=L` the vertices within L rings of the cloth's border take the physics'
+`a_pre` at the same (mixed) state each step, so the learned interior sees physically moved
+border vertices and the border feels the learned interior: one state, coupled both ways.
+Super-step models (`dv` over K steps) are evaluated every K steps; between evaluations the
+interior moves with the constant rate dv / (K dt) (damping already included in dv).
+
+The ground truth runs beside the rollout in float64 from the same start state, with the same
+solver code that generated the dataset, so comparisons happen at every step and beyond the
+stored horizon; where stored frames exist they are checked against it (`truth_shard_diff`).
+By default the start state itself is re-simulated in float64 (`exact_start`), so the physics
+as the model reproduces the ground truth bit for bit. Every step is checked against DESIGN's
+stability rules; the rollout stops at the first failing state, which is never recorded if it
+is non-finite.
+
+Cost: CPU time (`time.process_time`) of the model's part of the loop only (prediction,
+conversion, boundary physics, integration), excluding the ground-truth stepping and the
+checks, so `cost` is what the model would cost in a simulator.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from factory.cloth import ring_distance
+from factory.solver import Physics, simulate
+from rollout import metrics
+from rollout.models import RolloutModel
+
+
+@dataclass
+class RolloutResult:
+    """One rollout. Frames are the written states (step offsets from the start in `steps`)."""
+
+    scene_index: int
+    model: dict
+    start_frame: int
+    start_step: int
+    horizon: int
+    steps_done: int
+    stable_steps: int
+    stop_reason: str | None
+    steps: np.ndarray
+    times: np.ndarray
+    x: np.ndarray
+    v: np.ndarray
+    x_true: np.ndarray
+    v_true: np.ndarray
+    rmse: np.ndarray
+    stretch: np.ndarray
+    gt_max_stretch: float
+    stretch_bound: float
+    truth_shard_diff: float
+    cpu_seconds: float
+    model_evals: int
+    dt: float
+    boundary_layers: int
+    exact_start: bool
+    pinned: np.ndarray = field(repr=False, default=None)
+
+    def rel_rmse_at(self, n: int) -> float | None:
+        """rel_rmse of the state after n steps, None if the rollout stopped before it."""
+        if n == 0:
+            return 0.0 if self.exact_start else None
+        if n > self.stable_steps:
+            return None
+        return float(self.rmse[n - 1])
+
+    @property
+    def cost(self) -> float:
+        return metrics.cost_per_sim_second(self.cpu_seconds, self.steps_done, self.dt)
+
+    def errors(self) -> np.ndarray:
+        """Per-vertex distance to the ground truth of every written frame `(T, V)`."""
+        return metrics.vertex_error(self.x, self.x_true)
+
+    def to_metrics(self, checkpoints: tuple[int, ...] = (100, 1000), physics_cost: float | None
+                   = None) -> dict:
+        """The per-scene record of metrics.json."""
+        cps = sorted({c for c in checkpoints if c <= self.horizon} | {self.horizon})
+        out = {
+            "scene": self.scene_index, "model": self.model, "start_frame": self.start_frame,
+            "start_step": self.start_step, "horizon": self.horizon,
+            "stable_steps": self.stable_steps, "stop_reason": self.stop_reason,
+            "steps_done": self.steps_done,
+            "rel_rmse_at": {str(c): self.rel_rmse_at(c) for c in cps},
+            "rel_rmse_final": float(self.rmse[self.stable_steps - 1])
+            if self.stable_steps > 0 else None,
+            "rel_rmse_max": float(self.rmse[:self.stable_steps].max())
+            if self.stable_steps > 0 else None,
+            "max_stretch": float(np.nanmax(self.stretch[:self.stable_steps]))
+            if self.stable_steps > 0 else None,
+            "gt_max_stretch": self.gt_max_stretch, "stretch_bound": self.stretch_bound,
+            "truth_shard_diff": self.truth_shard_diff,
+            "boundary_layers": self.boundary_layers, "exact_start": self.exact_start,
+            "cpu_seconds": self.cpu_seconds, "model_evals": self.model_evals,
+            "cost": self.cost, "dt": self.dt, "frames_written": int(len(self.steps)),
+        }
+        if physics_cost is not None:
+            out["physics_cost"] = physics_cost
+            out["speedup"] = physics_cost / self.cost if self.cost > 0 else None
+        return out
+
+
+def gt_max_stretch(phys: Physics, scene_data) -> float:
+    """Largest spring stretch the scene's ground truth reaches.
+
+    The factory records it over every solver step (`SceneData.gt_max_stretch`); the stored
+    frames are measured too and the larger value is used (older datasets lack the record).
+    """
+    frames = max(phys.max_stretch(np.asarray(xf, dtype=np.float64)) for xf in scene_data.x)
+    rec = float(getattr(scene_data, "gt_max_stretch", float("nan")))
+    return float(max(frames, rec)) if np.isfinite(rec) else float(frames)
+
+
+def start_state(scene, scene_data, start_frame: int, exact: bool
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The float64 state at frame `start_frame`: re-simulated (exact) or read from the shard."""
+    n_frames = scene_data.x.shape[0]
+    if not 0 <= start_frame < n_frames:
+        raise ValueError(f"scene {scene_data.index}: start frame {start_frame} outside the "
+                         f"stored frames 0..{n_frames - 1}")
+    if not exact:
+        return (np.array(scene_data.x[start_frame], dtype=np.float64),
+                np.array(scene_data.v[start_frame], dtype=np.float64))
+    s = start_frame * scene.save_every
+    if s == 0:
+        return Physics(scene).initial_state()
+    tr = simulate(scene.replace(n_steps=s, save_every=s))
+    return tr.x[-1].copy(), tr.v[-1].copy()
+
+
+def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int = 1000, *,
+            every: int = 10, boundary_layers: int = 0, exact_start: bool = True,
+            keep_frames: bool = True) -> RolloutResult:
+    """Roll `model` out on one scene for `n_steps` solver steps from `start_frame`.
+
+    `scene_data` is a `factory.shards.SceneData` (any object with `index`, `scene`, `x`, `v`,
+    `pinned`). Frames are kept every `every` steps (0: only the start and the end) plus the
+    last stable state. Returns a `RolloutResult`; never raises for an unstable model.
+    """
+    scene = scene_data.scene
+    if n_steps < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    if every < 0:
+        raise ValueError(f"every must be >= 0, got {every}")
+    if boundary_layers < 0:
+        raise ValueError(f"boundary_layers must be >= 0, got {boundary_layers}")
+    phys, truth = Physics(scene), Physics(scene)
+    pinned = np.asarray(phys.pinned, dtype=bool)
+    if not np.array_equal(pinned, np.asarray(scene_data.pinned, dtype=bool)):
+        raise ValueError(f"scene {scene_data.index}: stored pin mask differs from the scene's")
+    free = ~pinned
+    width = scene.width
+    dt, c = scene.dt, scene.damping
+    bound_gt = gt_max_stretch(phys, scene_data)
+    bound = metrics.stretch_bound(bound_gt)
+    ring = (ring_distance(scene.rows, scene.cols) < boundary_layers) & free
+    use_ring = bool(ring.any())
+
+    x, v = start_state(scene, scene_data, start_frame, exact_start)
+    xt, vt = x.copy(), v.copy()
+    if exact_start is False:  # the truth must still be the float64 physics: re-simulate it
+        xt, vt = start_state(scene, scene_data, start_frame, True)
+    s0 = start_frame * scene.save_every
+    n_stored = scene_data.x.shape[0]
+
+    predict = model.bind(scene, pinned)
+    kind, K = model.target, max(1, int(model.k_steps))
+    if kind not in ("a_pre", "a_post", "dv"):
+        raise ValueError(f"model {model.name}: unknown target kind {kind!r}")
+
+    rmse = np.full(n_steps, np.nan)
+    stretch = np.full(n_steps, np.nan)
+    frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    if keep_frames:
+        frames.append((0, x.copy(), v.copy(), xt.copy(), vt.copy()))
+    shard_diff = 0.0
+    cpu = 0.0
+    evals = 0
+    n = 0
+    stop: str | None = None
+    a = np.empty_like(x)
+    rate = np.empty_like(x)
+    while n < n_steps and stop is None:
+        c0 = time.process_time()
+        t = (s0 + n) * dt
+        with np.errstate(all="ignore"):
+            y = predict(x, v, t)
+        evals += 1
+        if kind == "dv":
+            np.multiply(y, 1.0 / (K * dt), out=rate)  # a_post over the super-step
+        elif kind == "a_post":
+            rate[:] = y
+        cpu += time.process_time() - c0
+        for _ in range(min(K, n_steps - n)):
+            c0 = time.process_time()
+            t = (s0 + n) * dt
+            with np.errstate(all="ignore"):
+                if kind == "a_pre":
+                    a[:] = y
+                else:  # add back the damping the solver is about to subtract
+                    np.multiply(v, c, out=a)
+                    a += rate
+                if use_ring:
+                    a[ring] = phys.accel_pre(x, v, t)[ring]
+                x, v = phys.step(x, v, a, t)
+            cpu += time.process_time() - c0
+            # ---- ground truth and checks (not part of the model's cost)
+            xt, vt = truth.step(xt, vt, truth.accel_pre(xt, vt, t), t)
+            n += 1
+            step_abs = s0 + n
+            if step_abs % scene.save_every == 0 and step_abs // scene.save_every < n_stored:
+                sx = np.asarray(scene_data.x[step_abs // scene.save_every], dtype=np.float64)
+                shard_diff = max(shard_diff, float(np.abs(sx - xt).max()) / width)
+            finite = bool(np.isfinite(x).all() and np.isfinite(v).all())
+            st = phys.max_stretch(x) if finite else np.nan
+            r = metrics.rel_rmse(x, xt, free, width) if finite else np.nan
+            rmse[n - 1], stretch[n - 1] = r, st
+            stop = metrics.failure(finite, st, r, bound)
+            if stop is not None:
+                if stop != "nonfinite" and keep_frames:  # show the failing (finite) state
+                    frames.append((n, x.copy(), v.copy(), xt.copy(), vt.copy()))
+                break
+            if keep_frames and ((every and n % every == 0) or n == n_steps):
+                frames.append((n, x.copy(), v.copy(), xt.copy(), vt.copy()))
+    stable = n - 1 if stop is not None else n
+    if not keep_frames:  # still report start and last stable state in the arrays
+        frames = []
+    V = x.shape[0]
+
+    def stack(i: int) -> np.ndarray:
+        return np.stack([f[i] for f in frames]) if frames else np.zeros((0, V, 3))
+
+    steps = np.array([f[0] for f in frames], dtype=np.int64)
+    return RolloutResult(
+        scene_index=int(scene_data.index), model=model.describe(), start_frame=start_frame,
+        start_step=s0, horizon=n_steps, steps_done=n, stable_steps=stable, stop_reason=stop,
+        steps=steps, times=(s0 + steps) * dt, x=stack(1), v=stack(2), x_true=stack(3),
+        v_true=stack(4), rmse=rmse[:n], stretch=stretch[:n], gt_max_stretch=bound_gt,
+        stretch_bound=bound, truth_shard_diff=shard_diff, cpu_seconds=cpu, model_evals=evals,
+        dt=dt, boundary_layers=boundary_layers, exact_start=exact_start, pinned=pinned)
