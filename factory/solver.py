@@ -77,18 +77,14 @@ _FAST = dict(cache=True, nogil=True, error_model="numpy",
 
 
 @nb.njit(**_FAST)
-def _stencil_springs(X, V, S, dr, dc, L, k, kd, lbound):
-    """Force on the first endpoint of every spring (r, c) -> (r+dr, c+dc) into S[:, r, c - c0].
-
-    Spring damping kd acts on the relative velocity along the spring. Returns the number of
-    springs longer than `lbound` and the sum of all lengths (NaN if any state is NaN), so the
-    caller checks stability without a separate (unvectorisable) max scan.
+def _stencil_springs(X, V, S, Lb, dr, dc, L, k, kd):
+    """Force on the first endpoint of every spring (r, c) -> (r+dr, c+dc) into S[:, r, c - c0],
+    spring lengths into Lb[r, c - c0]. Spring damping kd acts on the relative velocity along
+    the spring. (Reductions inside this loop halved its speed: they live in `_scan_lengths`.)
     """
     R, C = X.shape[1], X.shape[2]
     c0 = max(0, -dc)
     n = C - abs(dc)
-    over = 0.0
-    lsum = 0.0
     for r in range(R - dr):
         r2 = r + dr
         xa, ya, za = X[0, r, c0:c0 + n], X[1, r, c0:c0 + n], X[2, r, c0:c0 + n]
@@ -96,6 +92,7 @@ def _stencil_springs(X, V, S, dr, dc, L, k, kd, lbound):
         yb = X[1, r2, c0 + dc:c0 + dc + n]
         zb = X[2, r2, c0 + dc:c0 + dc + n]
         sx, sy, sz = S[0, r, :n], S[1, r, :n], S[2, r, :n]
+        lr = Lb[r, :n]
         if kd == 0.0:
             for c in range(n):
                 dx = xb[c] - xa[c]
@@ -106,8 +103,7 @@ def _stencil_springs(X, V, S, dr, dc, L, k, kd, lbound):
                 sx[c] = s * dx
                 sy[c] = s * dy
                 sz[c] = s * dz
-                over += 1.0 if l > lbound else 0.0
-                lsum += l
+                lr[c] = l
         else:
             ua, va, wa = V[0, r, c0:c0 + n], V[1, r, c0:c0 + n], V[2, r, c0:c0 + n]
             ub = V[0, r2, c0 + dc:c0 + dc + n]
@@ -124,9 +120,8 @@ def _stencil_springs(X, V, S, dr, dc, L, k, kd, lbound):
                 sx[c] = s * dx
                 sy[c] = s * dy
                 sz[c] = s * dz
-                over += 1.0 if l > lbound else 0.0
-                lsum += l
-    return over, lsum
+                lr[c] = l
+    return
 
 
 @nb.njit(**_FAST)
@@ -149,11 +144,26 @@ def _scatter(F, S, dr, dc):
                 fb[c] -= b[c]
 
 
+@nb.njit(**_FAST)
+def _scan_lengths(Lb, rows, n, lbound):
+    """Number of lengths above lbound, and their sum (NaN/inf if any length is)."""
+    over = 0.0
+    lsum = 0.0
+    for r in range(rows):
+        lr = Lb[r]
+        for c in range(n):
+            l = lr[c]
+            over += 1.0 if l > lbound else 0.0
+            lsum += l
+    return over, lsum
+
+
 @nb.njit(**_JIT)
-def _stencil_forces(X, V, F, S, dr, dc, L, k, kd, max_stretch):
+def _stencil_forces(X, V, F, S, Lb, dr, dc, L, k, kd, max_stretch):
     """Add one stencil's spring forces to F; return its stability status (OK/NONFINITE/...)."""
-    over, lsum = _stencil_springs(X, V, S, dr, dc, L, k, kd, max_stretch * L)
+    _stencil_springs(X, V, S, Lb, dr, dc, L, k, kd)
     _scatter(F, S, dr, dc)
+    over, lsum = _scan_lengths(Lb, X.shape[1] - dr, X.shape[2] - abs(dc), max_stretch * L)
     if not lsum == lsum or lsum == math.inf:
         return NONFINITE
     return OVERSTRETCHED if over > 0.0 else OK
@@ -206,10 +216,10 @@ def _add_wind_gravity(A, V, inv_m, drag, wx, wy, wz, gx, gy, gz):
 
 
 @nb.njit(**_JIT)
-def _accel_pre(X, V, P, t, A, S):
+def _accel_pre(X, V, P, t, A, S, Lb):
     """a_pre = (springs + wind) / m + g into A; return the stability status.
 
-    S `(3, rows, cols)` is a scratch buffer. Status: OK, NONFINITE (a NaN/inf length) or
+    S `(3, rows, cols)` and Lb `(rows, cols)` are scratch buffers. Status: OK, NONFINITE (a NaN/inf length) or
     OVERSTRETCHED (a spring longer than max_stretch times its rest length).
     """
     A[:] = 0.0
@@ -227,7 +237,7 @@ def _accel_pre(X, V, P, t, A, S):
             k, L = P[K_BEND], 2.0 * h
         dr = 0 if (q == 0 or q == 4) else (2 if q == 5 else 1)
         dc = 1 if (q == 0 or q == 2) else (-1 if q == 3 else (2 if q == 4 else 0))
-        st = _stencil_forces(X, V, A, S, dr, dc, L, k, kd, ms)
+        st = _stencil_forces(X, V, A, S, Lb, dr, dc, L, k, kd, ms)
         if st == NONFINITE:
             status = NONFINITE
         elif st == OVERSTRETCHED and status == OK:
@@ -380,11 +390,12 @@ def _run(P, X, V, X0, pr, pc, free, n_steps, save_every, OX, OV, OA):
     A = np.zeros_like(X)
     Xb = np.zeros_like(X)
     S = np.zeros_like(X)
+    Lb = np.zeros(X.shape[1:])
     dt = P[DT]
     f = 0
     for n in range(n_steps + 1):
         t = n * dt
-        status = _accel_pre(X, V, P, t, A, S)
+        status = _accel_pre(X, V, P, t, A, S, Lb)
         # A non-finite position makes a structural spring length non-finite; a non-finite
         # velocity reaches the positions one step later; the end state is checked in full.
         if status == OK and n == n_steps and not _all_finite(X, V):
@@ -451,6 +462,7 @@ class Physics:
         self._A = np.zeros((3, R, C))
         self._Xb = np.zeros((3, R, C))
         self._S = np.zeros((3, R, C))
+        self._Lb = np.zeros((R, C))
 
     def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions and velocities `(V, 3)` at t = 0 (pins at their script)."""
@@ -463,7 +475,7 @@ class Physics:
         """a_pre `(V, 3)` at an arbitrary state: exact labels anywhere (noise injection)."""
         R, C = self.scene.rows, self.scene.cols
         A = np.zeros((3, R, C))
-        _accel_pre(to_soa(x, R, C), to_soa(v, R, C), self.P, float(t), A, self._S)
+        _accel_pre(to_soa(x, R, C), to_soa(v, R, C), self.P, float(t), A, self._S, self._Lb)
         return from_soa(A)
 
     def max_stretch(self, x: np.ndarray) -> float:
