@@ -219,8 +219,8 @@ def _add_wind_gravity(A, V, inv_m, drag, wx, wy, wz, gx, gy, gz):
 def _accel_pre(X, V, P, t, A, S, Lb):
     """a_pre = (springs + wind) / m + g into A; return the stability status.
 
-    S `(3, rows, cols)` and Lb `(rows, cols)` are scratch buffers. Status: OK, NONFINITE (a NaN/inf length) or
-    OVERSTRETCHED (a spring longer than max_stretch times its rest length).
+    S `(3, rows, cols)` and Lb `(rows, cols)` are scratch buffers. Status: OK, NONFINITE (a
+    NaN/inf length) or OVERSTRETCHED (a spring longer than max_stretch times its rest length).
     """
     A[:] = 0.0
     h = P[H]

@@ -96,7 +96,10 @@ def load_job(path: str | Path) -> Job:
 
 def _run(module: str, argv: list[str], comm) -> None:
     if comm.Get_rank() == 0:
-        print(f"\n== swatch {module.split('.')[-1]} " + " ".join(argv), flush=True)
+        from swatch.cli import COMMANDS
+
+        name = next((n for n, (m, _) in COMMANDS.items() if m == module), module)
+        print(f"\n== swatch {name} " + " ".join(argv), flush=True)
     rc = importlib.import_module(module).main(argv)
     if rc:
         raise RuntimeError(f"stage {module} {' '.join(argv)} exited {rc}")
@@ -115,8 +118,8 @@ def run_job(job: Job, out: Path, comm, stages: tuple[str, ...] | None = None) ->
         _run("learn.dataset", [str(data), "--out", str(feats), *job.features_args], comm)
     if "train" in todo:
         for t in job.train:
-            _run("learn.train", [str(feats), "--model", t.model, "--out",
-                                 str(out / "models" / t.name), *t.args], comm)
+            _run("swatch.train_cmd", [str(feats), "--model", t.model, "--out",
+                                      str(out / "models" / t.name), *t.args], comm)
     if "rollout" in todo:
         for t in job.train:
             _run("rollout.cli", [str(out / "models" / t.name), "--dataset", str(data),

@@ -1,0 +1,71 @@
+"""The main job end to end on 2 ranks, the job-config checks, and `swatch train --dagger`."""
+
+import json
+import textwrap
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+from mpirun import run_swatch
+
+from swatch.pipeline import JobError, load_job
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_main_job_runs_end_to_end_on_two_ranks(tmp_path):
+    out = tmp_path / "main"
+    proc = run_swatch(2, "pipeline", str(ROOT / "jobs" / "main.toml"), "--out", str(out),
+                      timeout=600, cwd=ROOT)
+    assert "pipeline done" in proc.stdout
+    # the dataset verifies with the independent checker
+    run_swatch(0, "verify", str(out / "data"), timeout=120)
+    for name in ("linear", "mlp"):
+        meta = json.loads((out / "models" / name / "model.json").read_text())
+        assert meta["kind"] == name and meta["training"]["ranks"] == 2
+        m = json.loads((out / "rollouts" / name / "metrics.json").read_text())
+        assert m["scenes"], m
+        for r in m["scenes"]:
+            assert 0 < r["stable_steps"] <= r["horizon"] == 300
+        pvds = sorted((out / "rollouts" / name).rglob("rollout.pvd"))
+        assert pvds
+        vtus = sorted(pvds[0].parent.rglob("*.vtu"))
+        mesh = meshio.read(vtus[-1])
+        assert {"velocity", "error", "pinned"} <= set(mesh.point_data)
+        assert np.isfinite(mesh.points).all()
+
+
+def test_job_config_errors_name_the_key(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[generate]\nconfig = "jobs/tiny.toml"\n[trian]\nmodel = "mlp"\n')
+    with pytest.raises(JobError, match="trian"):
+        load_job(bad)
+    bad.write_text('[features]\nset = "stencil-k5b1"\n')
+    with pytest.raises(JobError, match="generate.config"):
+        load_job(bad)
+    bad.write_text(textwrap.dedent("""
+        [generate]
+        config = "jobs/tiny.toml"
+        [[train]]
+        model = "mlp"
+    """))
+    with pytest.raises(JobError, match=r"train\[0\].name"):
+        load_job(bad)
+
+
+def test_train_with_dagger_records_rounds(tmp_path):
+    data, feats, model = tmp_path / "data", tmp_path / "feats", tmp_path / "lin"
+    run_swatch(0, "generate", str(ROOT / "jobs" / "tiny.toml"), "--out", str(data),
+               "--no-progress", timeout=300)
+    run_swatch(0, "features", str(data), "--out", str(feats), timeout=300)
+    run_swatch(2, "train", str(feats), "--model", "linear", "--out", str(model),
+               "--dataset", str(data), "--dagger", "1", "--dagger-steps", "60",
+               "--dagger-scenes", "0", "1", timeout=600)
+    meta = json.loads((model / "model.json").read_text())
+    dag = meta["dagger"]
+    assert len(dag["rounds"]) == 1 and dag["scenes"] == [0, 1]
+    r0 = dag["rounds"][0]
+    assert r0["rows_added"] > 0
+    assert all(0 < r["stable_steps"] <= 60 for r in r0["rollouts"])
+    assert "final" in dag and len(dag["final"]["rollouts"]) == 2
