@@ -30,6 +30,7 @@ import numpy as np
 from factory.config import FORMAT_VERSION, DatasetConfig, load_config
 from factory.scene import Scene
 from factory.solver import Physics, SolverError, simulate
+from swatch.atomic import sha256_file, write_json_atomic  # noqa: F401 (re-exported)
 
 LIBVER = ("v110", "v110")
 GZIP_LEVEL = 1  # shuffled float32 physics compresses ~20% at any level; level 1 is 3x faster
@@ -53,14 +54,6 @@ def scene_key(index: int) -> str:
     return f"{index:06d}"
 
 
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def config_json(config: DatasetConfig) -> str:
     """Canonical JSON of a config: what shards embed and what `config_sha256` hashes."""
     return json.dumps(config.to_dict(), sort_keys=True)
@@ -68,18 +61,6 @@ def config_json(config: DatasetConfig) -> str:
 
 def config_sha256(config: DatasetConfig) -> str:
     return hashlib.sha256(f"{FORMAT_VERSION}\n{config_json(config)}".encode()).hexdigest()
-
-
-def write_json_atomic(path: str | Path, obj: Any) -> None:
-    """Write JSON under a temporary name in the same directory, then rename over `path`."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, sort_keys=True)
-        fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------- scene data

@@ -26,6 +26,7 @@ import numba as nb
 import numpy as np
 
 from learn.features import SPLIT_CODE, SPLITS, FeatureSet, parse_target
+from swatch.atomic import sha256_file, write_json_atomic  # noqa: F401 (re-exported)
 
 FORMAT_VERSION = 1
 SHARD_RE = re.compile(r"^features-(\d{5,})\.h5$")
@@ -36,28 +37,6 @@ class FeatureFileError(RuntimeError):
 
 
 # ============================================================================ small helpers
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            blk = f.read(chunk)
-            if not blk:
-                break
-            h.update(blk)
-    return h.hexdigest()
-
-
-def write_json_atomic(path: str | Path, obj) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def shard_name(number: int) -> str:
     return f"features-{number:05d}.h5"
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import zipfile
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -30,6 +29,7 @@ from learn.forest import ForestRegressor
 from learn.knn import KNNRegressor
 from learn.linear import RidgeRegressor
 from learn.mlp import MLPRegressor
+from swatch.atomic import write_bytes_atomic
 
 FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
@@ -76,15 +76,6 @@ def _sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _weights_bytes(est) -> bytes:
     buf = io.BytesIO()
     if est.kind == "linear":
@@ -127,8 +118,8 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
         "n_outputs": int(estimator.n_outputs_),
         "weights": {"file": wname, "sha256": _sha256_bytes(data), "bytes": len(data)},
     })
-    _atomic_write(path / wname, data)
-    _atomic_write(path / MODEL_JSON, (json.dumps(doc, indent=1, sort_keys=True, default=_json)
+    write_bytes_atomic(path / wname, data)
+    write_bytes_atomic(path / MODEL_JSON, (json.dumps(doc, indent=1, sort_keys=True, default=_json)
                                       + "\n").encode())
     return doc
 

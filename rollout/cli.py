@@ -24,30 +24,20 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from swatch.atomic import write_json_atomic
 from swatch.mpi import abort_on_error, dynamic_items, rank_env_threads, world
 
 FORMAT_VERSION = 1
 
 
 def atomic_write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=1, allow_nan=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """metrics.json and friends keep their key order (records read top to bottom)."""
+    write_json_atomic(path, obj, sort_keys=False)
 
 
 def _jsonable(obj):

@@ -28,22 +28,11 @@ import meshio
 import numpy as np
 
 from factory.cloth import triangles
+from swatch.atomic import write_bytes_atomic
 
 
 class NonFiniteError(ValueError):
     """A frame to be written holds NaN or inf; nothing of that frame was written."""
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def write_vtu(path: str | Path, points: np.ndarray, cells: np.ndarray,
@@ -134,7 +123,7 @@ class SeriesWriter:
     def close(self) -> Path:
         """Write `<name>.pvd` atomically, then remove frame files a previous run left over."""
         pvd = self.out_dir / f"{self.name}.pvd"
-        _atomic_write_bytes(pvd, pvd_text(self.entries).encode())
+        write_bytes_atomic(pvd, pvd_text(self.entries).encode())
         keep = {Path(rel).name for _, rel in self.entries}
         pattern = re.compile(rf"{re.escape(self.name)}_\d{{6}}\.vtu")
         for f in self.frame_dir.iterdir():
