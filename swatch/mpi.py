@@ -12,10 +12,15 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import time
 import traceback
 from collections.abc import Iterator
 
 from mpi4py import MPI
+
+
+#: seconds between printing a rank's error and aborting the job
+ABORT_GRACE = 1.0
 
 
 def world() -> MPI.Comm:
@@ -40,6 +45,9 @@ def abort_on_error(comm: MPI.Comm) -> Iterator[None]:
         msg = "".join(traceback.format_exception(exc))
         sys.stderr.write(f"[rank {comm.Get_rank()}/{comm.Get_size()}] error:\n{msg}")
         sys.stderr.flush()
+        # Give the launcher time to forward the message: Abort kills every process at once
+        # and, on a loaded machine, hydra was seen dropping output still in the pipe.
+        time.sleep(ABORT_GRACE)
         comm.Abort(1)
 
 
