@@ -18,7 +18,6 @@ from collections.abc import Iterator
 
 from mpi4py import MPI
 
-
 #: seconds between printing a rank's error and aborting the job
 ABORT_GRACE = 1.0
 
