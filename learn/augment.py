@@ -99,7 +99,7 @@ def noisy_rows(dataset, feats, sigma: float, comm=None, copies: int = 1, frame_s
                 x = x0.copy()
                 x[free] += sigma * scene.spacing * rng.standard_normal((int(free.sum()), 3))
                 y = exact_labels(ph, target, scene, x, v0, t)
-                X = fs.compute(x, v0, scene, sd.pinned)
+                X = fs.compute(x, v0, scene, sd.pinned, t=t)
                 Xs.append(np.asarray(X[verts], np.float32))
                 Ys.append(np.asarray(y[verts], np.float32))
     if not Xs:
@@ -146,13 +146,14 @@ def pushforward_rows(dataset, feats, model, steps: int, comm=None, frame_stride:
             t = float(f) * scene.save_every * scene.dt
             for _ in range(int(steps)):
                 a = ph.accel_pre(x, v, t)  # pinned rows: unused by the integrator
-                pred = model.predict(fs.compute(x, v, scene, sd.pinned)[free])
+                pred = model.predict(fs.compute(x, v, scene, sd.pinned, t=t)[free])
                 a[free] = pred + (scene.damping * v[free] if tg.kind == "a_post" else 0.0)
                 x, v = ph.step(x, v, a, t)
                 t += scene.dt
                 if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v))):
                     break
-                Xs.append(np.asarray(fs.compute(x, v, scene, sd.pinned)[verts], np.float32))
+                Xs.append(np.asarray(fs.compute(x, v, scene, sd.pinned, t=t)[verts],
+                                      np.float32))
                 Ys.append(np.asarray(exact_labels(ph, tg.name, scene, x, v, t)[verts],
                                      np.float32))
     if not Xs:

@@ -24,7 +24,9 @@ Box sums come from 2-D summed-area tables (float64) in numba: O(1) per box.
 
 Extras (switchable): own velocity (3), topological distance to the nearest edge (1), pinned
 flag (1), material (6: spacing, k_struct/m, k_shear/m, k_bend/m, spring_damping/m, damping),
-gravity (3).
+gravity (3), wind (4: the wind's pull (drag/m) w(t) and drag/m; the solver's wind force per
+vertex is drag (w(t) - v), so with the own velocity these make a_pre's wind term exact; the
+only extras that depend on time, hence the `t` argument of `compute`).
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ class FeatureSet:
     pinned_flag: bool = False
     material: bool = False
     gravity: bool = False
+    wind: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
@@ -85,7 +88,8 @@ class FeatureSet:
         if self.edge not in EDGE_MODES:
             raise FeatureError(f"feature set {self.name}: edge={self.edge!r}: must be one of "
                                f"{EDGE_MODES}")
-        for f in ("own_velocity", "edge_distance", "pinned_flag", "material", "gravity"):
+        for f in ("own_velocity", "edge_distance", "pinned_flag", "material", "gravity",
+                  "wind"):
             if not isinstance(getattr(self, f), bool):
                 raise FeatureError(f"feature set {self.name}: {f}={getattr(self, f)!r}: "
                                    "must be true or false")
@@ -107,7 +111,7 @@ class FeatureSet:
     @property
     def n_features(self) -> int:
         return (self.n_box_features + 3 * self.own_velocity + self.edge_distance
-                + self.pinned_flag + 6 * self.material + 3 * self.gravity)
+                + self.pinned_flag + 6 * self.material + 3 * self.gravity + 4 * self.wind)
 
     def feature_names(self) -> list[str]:
         names = []
@@ -124,6 +128,8 @@ class FeatureSet:
                       "damping"]
         if self.gravity:
             names += ["g.x", "g.y", "g.z"]
+        if self.wind:
+            names += ["wind_pull.x", "wind_pull.y", "wind_pull.z", "wind_drag/m"]
         return names
 
     # ------------------------------------------------------------------ (de)serialisation
@@ -148,9 +154,14 @@ class FeatureSet:
 
     # ------------------------------------------------------------------ compute
     def compute(self, x: np.ndarray, v: np.ndarray, scene: Scene,
-                pinned: np.ndarray | None = None) -> np.ndarray:
-        """Features of one state `(V, 3)` -> `(V, n)` or of frames `(F, V, 3)` -> `(F, V, n)`."""
-        return compute_features(self, x, v, scene, pinned)
+                pinned: np.ndarray | None = None, t: float | np.ndarray | None = None
+                ) -> np.ndarray:
+        """Features of one state `(V, 3)` -> `(V, n)` or of frames `(F, V, 3)` -> `(F, V, n)`.
+
+        `t` (seconds; one per frame for frames) is needed by sets with `wind`; frames default
+        to the scene's saved times `f * save_every * dt`.
+        """
+        return compute_features(self, x, v, scene, pinned, t=t)
 
 
 #: The registry of named feature sets (name -> FeatureSet). Bump `version` when a set changes.
@@ -165,10 +176,13 @@ FEATURE_SETS: dict[str, FeatureSet] = {
                    edge_distance=True, pinned_flag=True, material=True),
         FeatureSet("wide-k5b3", 1, k=5, b=3, edge="virtual", own_velocity=True,
                    edge_distance=True, pinned_flag=True, material=True),
+        FeatureSet("stencil-k5b1-wind", 1, k=5, b=1, edge="virtual", own_velocity=True,
+                   edge_distance=True, pinned_flag=True, material=True, wind=True),
     )
 }
-#: The recommended set: the exact spring support plus what a model needs to tell cloths apart.
-DEFAULT_SET = "stencil-k5b1"
+#: The recommended set: the exact spring support plus what a model needs to tell cloths apart
+#: (material) and to account for every force the solver applies (own velocity, wind).
+DEFAULT_SET = "stencil-k5b1-wind"
 
 
 def get_feature_set(name: str) -> FeatureSet:
@@ -451,6 +465,33 @@ def _check_state(x: np.ndarray, v: np.ndarray, scene: Scene) -> None:
         raise FeatureError(f"x {x.shape} and v {v.shape} differ in shape")
 
 
+def wind_extras(scene: Scene, times: np.ndarray) -> np.ndarray:
+    """The wind columns for each time: `(T, 4)` = ((drag/m) w(t), drag/m), zero without wind."""
+    from factory.reference import wind_velocity
+
+    times = np.atleast_1d(np.asarray(times, dtype=np.float64))
+    out = np.zeros((times.shape[0], 4))
+    if scene.wind != "off" and scene.wind_drag > 0:
+        dm = scene.wind_drag / scene.mass
+        for q, t in enumerate(times):
+            out[q, :3] = dm * wind_velocity(scene, float(t))
+        out[:, 3] = dm
+    return out
+
+
+def frame_times(fs: FeatureSet, scene: Scene, n_frames: int, t) -> np.ndarray | None:
+    """Per-frame times for the wind extras (None when the set has no wind)."""
+    if not fs.wind:
+        return None
+    if t is None:
+        return np.arange(n_frames) * scene.save_every * scene.dt
+    ts = np.atleast_1d(np.asarray(t, dtype=np.float64))
+    if ts.shape != (n_frames,) or not np.isfinite(ts).all():
+        raise FeatureError(f"feature set {fs.name} needs one finite time per frame: got t with "
+                           f"shape {ts.shape} for {n_frames} frame(s)")
+    return ts
+
+
 def constant_extras(fs: FeatureSet, scene: Scene, pinned: np.ndarray | None = None
                     ) -> np.ndarray:
     """Per-vertex extras that do not change with the state: `(V, n)` float64, feature order."""
@@ -472,11 +513,13 @@ def constant_extras(fs: FeatureSet, scene: Scene, pinned: np.ndarray | None = No
 
 def compute_rows(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
                  pinned: np.ndarray | None, frames: np.ndarray, verts: np.ndarray,
-                 out: np.ndarray | None = None) -> np.ndarray:
+                 out: np.ndarray | None = None, times: np.ndarray | None = None
+                 ) -> np.ndarray:
     """Features of selected samples: rows (frames[i], verts[i]) of x, v `(F, V, 3)` -> (n, F).
 
     Only the requested samples are gathered (the feature pass with `--max-per-scene` never
-    builds the full `(F, V, n)` array). `frames` must be ascending.
+    builds the full `(F, V, n)` array). `frames` must be ascending. `times` (one per frame of
+    x, seconds) feeds the wind extras; by default frame f is at `f * save_every * dt`.
     """
     x = np.asarray(x)
     v = np.asarray(v)
@@ -516,12 +559,15 @@ def compute_rows(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
     M = np.empty((R + 2 * pad, C + 2 * pad, 8))
     _feature_rows(x, v, lay, R, C, fs.k, fs.b, virtual, dr, dc, off, fs.own_velocity, const,
                   frames, verts, S, M, out)
+    ts = frame_times(fs, scene, x.shape[0], times)
+    if ts is not None:
+        out[:, fs.n_features - 4:] = wind_extras(scene, ts)[frames]
     return out
 
 
 def compute_features(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
-                     pinned: np.ndarray | None = None, out: np.ndarray | None = None
-                     ) -> np.ndarray:
+                     pinned: np.ndarray | None = None, out: np.ndarray | None = None,
+                     t: float | np.ndarray | None = None) -> np.ndarray:
     """Features of `fs` for one state `(V, 3)` or frames `(F, V, 3)`, float32.
 
     `pinned` (bool `(V,)`) defaults to the scene's pin layout. `out`, if given, is a float32
@@ -542,26 +588,32 @@ def compute_features(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
         if res.shape != (nF, V, n) or res.dtype != np.float32 or not res.flags.c_contiguous:
             raise FeatureError(f"out has shape {res.shape} {res.dtype}; need a contiguous "
                                f"{(nF, V, n)} float32 array")
+    if single and fs.wind and t is None:
+        raise FeatureError(f"feature set {fs.name} includes wind: pass the state's time t")
     frames = np.repeat(np.arange(nF, dtype=np.int64), V)
     verts = np.tile(np.arange(V, dtype=np.int64), nF)
-    compute_rows(fs, xs, vs, scene, pinned, frames, verts, out=res.reshape(nF * V, n))
+    compute_rows(fs, xs, vs, scene, pinned, frames, verts, out=res.reshape(nF * V, n),
+                 times=t)
     return res[0] if single else res
 
 
 def _fill_extras(fs: FeatureSet, res: np.ndarray, vs: np.ndarray, scene: Scene,
-                 pinned: np.ndarray | None) -> None:
+                 pinned: np.ndarray | None, t=None) -> None:
     """Extras for the reference implementations (numpy, column by column)."""
     col = fs.n_box_features
     if fs.own_velocity:
         res[:, :, col:col + 3] = vs
         col += 3
     const = constant_extras(fs, scene, pinned)
-    res[:, :, col:] = const[None]
+    res[:, :, col:col + const.shape[1]] = const[None]
+    ts = frame_times(fs, scene, res.shape[0], t)
+    if ts is not None:
+        res[:, :, fs.n_features - 4:] = wind_extras(scene, ts)[:, None, :]
 
 
 # ============================================================================ references
 def naive_features(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
-                   pinned: np.ndarray | None = None) -> np.ndarray:
+                   pinned: np.ndarray | None = None, t: float | None = None) -> np.ndarray:
     """The definition, loop by loop (tests only): every cell of every box, virtual vertices
     built explicitly as the centre plus the cell's grid offset at rest spacing."""
     x = np.asarray(x, dtype=np.float64)
@@ -595,14 +647,18 @@ def naive_features(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
                     out[q, col:col + 3] = ps / n_on
                     out[q, col + 3:col + 6] = vs / n_on
                 col += 6
-    _fill_extras(fs, out[None], v[None], scene, pinned)
+    if fs.wind and t is None:
+        raise FeatureError(f"feature set {fs.name} includes wind: pass the state's time t")
+    _fill_extras(fs, out[None], v[None], scene, pinned, t)
     return out
 
 
 def numpy_features(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
-                   pinned: np.ndarray | None = None) -> np.ndarray:
+                   pinned: np.ndarray | None = None, t: float | np.ndarray | None = None
+                   ) -> np.ndarray:
     """A plain vectorised numpy implementation (padded grid, one shifted slice per cell): the
     benchmark's yardstick, O(b^2) per box."""
+    t_state = t  # (the box loop below reuses the name t)
     x = np.asarray(x, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     _check_state(x, v, scene)
@@ -648,5 +704,7 @@ def numpy_features(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
         out[..., 6 * t:6 * t + 3] = pos
         out[..., 6 * t + 3:6 * t + 6] = vel
     out = out.reshape(nF, R * C, fs.n_features)
-    _fill_extras(fs, out, vs, scene, pinned)
+    if single and fs.wind and t_state is None:
+        raise FeatureError(f"feature set {fs.name} includes wind: pass the state's time t")
+    _fill_extras(fs, out, vs, scene, pinned, t_state)
     return out[0] if single else out

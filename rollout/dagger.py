@@ -71,7 +71,7 @@ def visited_rows(model: LearnedModel, scene_data, result, frames: list[int]):
     for k in frames:
         x, v = result.x[k], result.v[k]
         step = result.start_step + int(result.steps[k])
-        X = model.feature_set.compute(x, v, sc, scene_data.pinned)[free]
+        X = model.feature_set.compute(x, v, sc, scene_data.pinned, t=step * sc.dt)[free]
         Y = exact_labels(ph, model.loaded.target, sc, x, v, step * sc.dt)[free]
         Xs.append(X.astype(np.float32))
         Ys.append(Y.astype(np.float32))

@@ -82,7 +82,7 @@ class LearnedModel(RolloutModel):
         pinned = np.asarray(pinned, dtype=bool)
 
         def predictor(x: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
-            return np.asarray(predict(fs.compute(x, v, scene, pinned)), dtype=np.float64)
+            return np.asarray(predict(fs.compute(x, v, scene, pinned, t=t)), dtype=np.float64)
 
         return predictor
 

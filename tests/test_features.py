@@ -87,7 +87,8 @@ def test_batched_equals_per_frame():
         batch = fs.compute(x, v, scene)
         assert batch.shape == (4, 30, fs.n_features)
         for f in range(4):
-            assert np.array_equal(batch[f], fs.compute(x[f], v[f], scene))
+            t = f * scene.save_every * scene.dt
+            assert np.array_equal(batch[f], fs.compute(x[f], v[f], scene, t=t))
 
 
 def test_sentinel_marks_only_boxes_without_a_vertex():
@@ -361,3 +362,39 @@ def test_chan_merge_matches_one_pass():
     assert merged["n"] == 999
     np.testing.assert_allclose(merged["x_mean"], whole["x_mean"], rtol=1e-14)
     np.testing.assert_allclose(merged["x_m2"], whole["x_m2"], rtol=1e-9)
+
+
+def test_wind_features_complete_a_pre_in_gusty_wind():
+    """With the wind extras, a_pre of a windy scene is an exact function of the features."""
+    scene = Scene(rows=8, cols=9, n_steps=300, save_every=30, wind="gusty",
+                  wind_velocity=(2.0, 1.0, 0.0), wind_drag=0.004, gust_amplitude=0.8,
+                  gust_frequency=3.0, perturbation=0.1, seed=4)
+    tr = simulate(scene)
+    x32, v32 = tr.x.astype(np.float32), tr.v.astype(np.float32)
+    fs = FEATURE_SETS["stencil-k5b1-wind"]
+    X = fs.compute(x32, v32, scene)  # frames at their saved times
+    names = fs.feature_names()
+    col = {n: i for i, n in enumerate(names)}
+    pull = X[..., col["wind_pull.x"]:col["wind_pull.z"] + 1].astype(np.float64)
+    dm = X[..., col["wind_drag/m"]].astype(np.float64)[..., None]
+    vown = X[..., col["v.x"]:col["v.z"] + 1].astype(np.float64)
+    A = spring_accel_from_features(fs, X, scene) + pull - dm * vown
+    ph = Physics(scene)
+    ref = np.stack([ph.accel_pre(x32[f].astype(np.float64), v32[f].astype(np.float64),
+                                 f * scene.save_every * scene.dt) for f in range(len(x32))])
+    wind_part = np.abs(pull).max()
+    assert wind_part > 1.0  # the wind really pulls (m/s^2)
+    # without the wind columns the reconstruction misses by about the wind's pull
+    assert np.abs(spring_accel_from_features(fs, X, scene) - ref).max() > 0.5 * wind_part
+    kmax = (scene.k_struct + scene.k_shear + scene.k_bend) / scene.mass
+    tol = 1e-6 * np.abs(ref).max() + 8 * kmax * EPS32 * np.abs(x32).max()
+    assert np.abs(A - ref).max() < tol
+    # one state at a time needs its time
+    with pytest.raises(FeatureError, match="wind"):
+        fs.compute(x32[1], v32[1], scene)
+    single = fs.compute(x32[2], v32[2], scene, t=2 * scene.save_every * scene.dt)
+    assert np.array_equal(single, X[2])
+    # the references agree
+    np.testing.assert_allclose(naive_features(fs, x32[3], v32[3], scene,
+                                              t=3 * scene.save_every * scene.dt), X[3],
+                               rtol=1e-5, atol=1e-5)
