@@ -329,15 +329,28 @@ class Dataset:
             raise KeyError(f"scene {index} is not in {self.path} "
                            f"(0..{self.config.n_scenes - 1})")
         info = self.shard_of(index)
-        with h5py.File(self.path / info.name, "r") as f:
+        with self._open(info) as f:
             return _read_scene_group(f["scenes"][scene_key(index)], index)
+
+    def _open(self, info: ShardInfo) -> h5py.File:
+        """Open a shard for reading; a damaged file is named with what to do about it."""
+        path = self.path / info.name
+        try:
+            size = path.stat().st_size
+            if info.size and size != info.size:
+                raise OSError(f"size {size} bytes, dataset.json records {info.size}")
+            return h5py.File(path, "r")
+        except (OSError, KeyError) as exc:
+            raise DatasetError(f"{path}: cannot be read ({exc}); check with `swatch verify "
+                               f"{self.path}` and rerun `swatch generate` on the same config "
+                               f"to redo the damaged shard") from exc
 
     def iter_shard(self, name: str) -> Iterator[SceneData]:
         """The accepted scenes of one shard, in index order (one open file)."""
         info = next((s for s in self.shards if s.name == name), None)
         if info is None:
             raise KeyError(f"no shard {name!r} in {self.path}")
-        with h5py.File(self.path / info.name, "r") as f:
+        with self._open(info) as f:
             for i in info.scenes:
                 yield _read_scene_group(f["scenes"][scene_key(i)], i)
 

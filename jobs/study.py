@@ -140,14 +140,16 @@ def _at(res: dict, n: int) -> str:
     return f"{_med(v)} ({sum(t is not None for t in v)}/{len(v)})"
 
 
-def row_text(name: str, res: dict, steps: int) -> str:
+def row_text(name: str, res: dict, steps: int, long_all: int | None = None) -> str:
     st = [r["stable_steps"] for r in res["scenes"]]
     sp = [r.get("speedup") for r in res["scenes"] if r.get("speedup")]
     long = res.get("long")
     if long:
         ls = [r["stable_steps"] for r in long]
-        lt = (f"{int(np.median(ls))} / {min(ls)} (final rel_rmse "
-              f"{_med([r['rel_rmse_final'] for r in long])})")
+        lh = int(res["long_horizon"])
+        lt = (f"{int(np.median(ls))} / {min(ls)}"
+              + (f" of {lh} (capped)" if long_all is not None and lh != long_all else "")
+              + f" (final rel_rmse {_med([r['rel_rmse_final'] for r in long])})")
     elif int(res.get("long_horizon", 0)) <= int(res.get("horizon", steps)):
         lt = "not run (capped)"
     else:
@@ -160,7 +162,7 @@ def table_text(results: dict, steps: int, long: int) -> str:
     header = ("| row | stable steps median / min | rel_rmse @100 median (n) | rel_rmse @1000 "
               f"median (n) | stable steps of {long} (median / min) | speedup median |\n"
               "|---|---|---|---|---|---|")
-    return "\n".join([header] + [row_text(n, r, steps) for n, r in results.items()])
+    return "\n".join([header] + [row_text(n, r, steps, long) for n, r in results.items()])
 
 
 def model_note(spec: str, res: dict) -> str:
@@ -289,7 +291,8 @@ def make_rows(args, out: Path, ds) -> list[Row]:
         Row(f"forest ({args.trees} extra trees)",
             lambda: train(out, "forest", fv(), "forest",
                           {"n_estimators": args.trees, "variant": "extra",
-                           "min_samples_leaf": 5}, max_rows=args.forest_rows)),
+                           "min_samples_leaf": 5}, max_rows=args.forest_rows),
+            long=args.forest_long),
         Row("MLP + 2 boundary layers", base, layers=2, base_mlp=True),
         Row("MLP + noise (0.02 h, physics labels)",
             lambda: train(out, "mlp-noise", fv(), "mlp", mlp, noise=0.02,
@@ -373,6 +376,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--trees", type=int, default=32, help="forest trees (32)")
     p.add_argument("--forest-rows", type=int, default=None,
                    help="forest training rows cap (default: all)")
+    p.add_argument("--forest-long", type=int, default=20000,
+                   help="long horizon of the forest row (20000; ~7 ms per step)")
     p.add_argument("--dagger-rounds", type=int, default=2)
     p.add_argument("--jobs", type=int, default=1,
                    help="rows evaluated in parallel processes, one thread each (1)")
@@ -408,16 +413,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.jobs <= 1:
         for row in rows:
             results[row.name] = run_row(args, row, ds)
-            print(row_text(row.name, results[row.name], args.steps), flush=True)
+            print(row_text(row.name, results[row.name], args.steps, args.long), flush=True)
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
+        # slowest rows first (forest: a long rollout at ~7 ms a step; retraining rows next)
+        first = ("forest", "MLP + DAgger", "MLP + noise", "k-NN k=", "MLP, stencil")
+        order = sorted(rows, key=lambda r: next((i for i, p in enumerate(first)
+                                                 if r.name.startswith(p)), len(first)))
         with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn")) as pool:
-            futs = {pool.submit(_worker, argv, r.name): r.name for r in rows}
+            futs = {pool.submit(_worker, argv, r.name): r.name for r in order}
             for f in as_completed(futs):
                 results[futs[f]] = f.result()
-                print(row_text(futs[f], results[futs[f]], args.steps), flush=True)
+                print(row_text(futs[f], results[futs[f]], args.steps, args.long), flush=True)
     results = {r.name: results[r.name] for r in rows}   # table in row order
     sizes = ", ".join(f"{ds['test'].read_scene(i).scene.rows}x"
                       f"{ds['test'].read_scene(i).scene.cols}"
@@ -435,7 +444,8 @@ def main(argv: list[str] | None = None) -> int:
                f"{args.knn_algorithm} search, horizon {args.knn_steps or args.steps}, long "
                f"horizon {'not run' if not args.knn_long else args.knn_long}"
                if knn_rows else "")
-            + (f"; forest rows cap {args.forest_rows}" if args.forest_rows else "")
+            + (f"; forest rows: {args.forest_rows or 'all'} training rows, long horizon "
+               f"{args.forest_long}" if any(r.name.startswith("forest") for r in rows) else "")
             + f"; {args.jobs} parallel row job(s); shared inputs {t_shared:.0f} s; total "
             f"{time.time() - t0:.0f} s wall")
     notes = notes_text(results)

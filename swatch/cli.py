@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import os
 import sys
 
 #: subcommand -> (module, one-line help)
@@ -58,7 +59,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swatch: unknown command {name!r}\n\n{usage(cmds)}", file=sys.stderr)
         return 2
     module = importlib.import_module(cmds[name][0])
-    return int(module.main(rest) or 0)
+    try:
+        return int(module.main(rest) or 0)
+    except (ValueError, OSError, KeyError, RuntimeError) as exc:
+        # Bad input (a wrong option value, a missing or damaged file, a model from elsewhere)
+        # gets one clear line, not a traceback; SWATCH_DEBUG=1 shows the traceback. (Under
+        # mpiexec with several ranks, `abort_on_error` has already printed it and aborted.)
+        if os.environ.get("SWATCH_DEBUG"):
+            raise
+        msg = str(exc) if not isinstance(exc, KeyError) else str(exc.args[0])
+        print(f"swatch {name}: error: {msg}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

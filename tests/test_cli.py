@@ -1,0 +1,44 @@
+"""The `swatch` command: its help lists real stages, and bad input gets one clear line."""
+
+import shutil
+from pathlib import Path
+
+from mpirun import run_swatch
+
+from factory.scene import Scene
+from factory.shards import write_dummy_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_help_lists_every_stage_and_each_has_help():
+    out = run_swatch(0, "--help", timeout=60).stdout
+    for cmd in ("generate", "verify", "features", "train", "rollout", "bench", "pipeline"):
+        assert f"  {cmd} " in out
+        sub = run_swatch(0, cmd, "--help", timeout=60).stdout
+        assert "usage:" in sub
+    assert run_swatch(0, "nonsense", check=False, timeout=60).returncode == 2
+
+
+def test_damaged_shard_is_named_without_a_traceback(tmp_path):
+    scenes = [Scene(rows=6, cols=6, n_steps=40, save_every=10, index=i) for i in range(4)]
+    ds = write_dummy_dataset(tmp_path / "data", scenes, scenes_per_shard=2)
+    bad = ds.path / ds.shards[1].name
+    data = bad.read_bytes()
+    bad.write_bytes(data[: len(data) // 3])
+    proc = run_swatch(0, "features", str(ds.path), "--out", str(tmp_path / "feats"),
+                      check=False, timeout=120)
+    assert proc.returncode != 0
+    assert bad.name in proc.stderr and "swatch verify" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    # nothing half-written is left looking complete
+    assert not (tmp_path / "feats" / "stats.json").exists()
+
+
+def test_missing_dataset_and_bad_option_values_are_one_line(tmp_path):
+    proc = run_swatch(0, "rollout", "physics", "--dataset", str(tmp_path / "nope"),
+                      "--scene", "0", "--steps", "5", "--out", str(tmp_path / "r"),
+                      check=False, timeout=60)
+    assert proc.returncode != 0 and "dataset.json" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    shutil.rmtree(tmp_path / "r", ignore_errors=True)
