@@ -171,7 +171,8 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
     return LoadedModel(est, meta, out)
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser(extra_kinds: tuple[str, ...] = ()) -> argparse.ArgumentParser:
+    """The `swatch train` parser; `extra_kinds` lets a wrapping command add model kinds."""
     p = argparse.ArgumentParser(
         prog="swatch train",
         description="Train a per-vertex model on feature shards (data-parallel under "
@@ -179,10 +180,11 @@ def _parser() -> argparse.ArgumentParser:
                     "model directory (model.json + weights that cannot run code on load).",
         epilog="Example: mpiexec -n 2 swatch train feats/ --model mlp --out models/mlp "
                "--hidden 128 --depth 3 --epochs 20.  Noise injection: --noise 0.01 "
-               "--dataset data/ adds states perturbed by 1%% of the rest spacing, labelled "
+               "--dataset data/ adds states perturbed by 1% of the rest spacing, labelled "
                "by the physics. Rerunning an interrupted mlp run resumes from its checkpoint.")
     p.add_argument("feats", help="feature directory written by `swatch features`")
-    p.add_argument("--model", required=True, choices=sorted(KINDS), help="model family")
+    p.add_argument("--model", required=True, choices=sorted(KINDS) + sorted(extra_kinds),
+                   help="model family")
     p.add_argument("--out", required=True, help="model directory to write")
     p.add_argument("--seed", type=int, default=0, help="seed of trees / MLP init / noise")
     p.add_argument("--max-rows", type=int, default=None,
@@ -268,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     from swatch.mpi import abort_on_error, rank_env_threads, world
 
     rank_env_threads()
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     params = params_from_args(args)
     comm = world()
     with abort_on_error(comm):

@@ -69,3 +69,26 @@ def test_train_with_dagger_records_rounds(tmp_path):
     assert r0["rows_added"] > 0
     assert all(0 < r["stable_steps"] <= 60 for r in r0["rollouts"])
     assert "final" in dag and len(dag["final"]["rollouts"]) == 2
+
+
+def test_swatch_train_spring_law_is_rank_independent_and_stays_on_the_truth(tmp_path):
+    data, feats = tmp_path / "data", tmp_path / "feats"
+    run_swatch(0, "generate", str(ROOT / "jobs" / "tiny.toml"), "--out", str(data),
+               "--no-progress", timeout=300)
+    run_swatch(0, "features", str(data), "--out", str(feats), timeout=300)
+    coefs = []
+    for n, name in ((0, "s1"), (2, "s2")):
+        run_swatch(n, "train", str(feats), "--model", "spring", "--out", str(tmp_path / name),
+                   "--dataset", str(data), timeout=600)
+        meta = json.loads((tmp_path / name / "model.json").read_text())
+        assert meta["kind"] == "spring"
+        coefs.append(np.array(meta["coef"]))
+    np.testing.assert_allclose(coefs[1], coefs[0], rtol=1e-8, atol=1e-10 * np.abs(coefs[0]).max())
+    out = tmp_path / "roll"
+    run_swatch(0, "rollout", str(tmp_path / "s2"), "--dataset", str(data), "--split", "test",
+               "--steps", "500", "--every", "0", "--out", str(out), timeout=600)
+    recs = json.loads((out / "metrics.json").read_text())["scenes"]
+    assert recs
+    for r in recs:  # held-out scenes (wind, colliders, handles included in tiny.toml)
+        assert r["stable_steps"] == 500
+        assert r["rel_rmse_final"] < 1e-3
