@@ -118,8 +118,11 @@ def run_job(job: Job, out: Path, comm, stages: tuple[str, ...] | None = None) ->
         _run("learn.dataset", [str(data), "--out", str(feats), *job.features_args], comm)
     if "train" in todo:
         for t in job.train:
+            # the source dataset, for the stages that relabel with the physics (noise,
+            # pushforward, DAgger) and for the spring law, which reads states directly
+            extra = [] if "--dataset" in t.args else ["--dataset", str(data)]
             _run("swatch.train_cmd", [str(feats), "--model", t.model, "--out",
-                                      str(out / "models" / t.name), *t.args], comm)
+                                      str(out / "models" / t.name), *t.args, *extra], comm)
     if "rollout" in todo:
         for t in job.train:
             _run("rollout.cli", [str(out / "models" / t.name), "--dataset", str(data),

@@ -21,9 +21,11 @@ def test_main_job_runs_end_to_end_on_two_ranks(tmp_path):
     assert "pipeline done" in proc.stdout
     # the dataset verifies with the independent checker
     run_swatch(0, "verify", str(out / "data"), timeout=120)
-    for name in ("linear", "mlp"):
+    for name in ("linear", "mlp", "spring"):
         meta = json.loads((out / "models" / name / "model.json").read_text())
-        assert meta["kind"] == name and meta["training"]["ranks"] == 2
+        assert meta["kind"] == name
+        if name != "spring":
+            assert meta["training"]["ranks"] == 2
         m = json.loads((out / "rollouts" / name / "metrics.json").read_text())
         assert m["scenes"], m
         for r in m["scenes"]:
