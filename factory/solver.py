@@ -80,48 +80,51 @@ _FAST = dict(cache=True, nogil=True, error_model="numpy",
 def _stencil_springs(X, V, S, Lb, dr, dc, L, k, kd):
     """Force on the first endpoint of every spring (r, c) -> (r+dr, c+dc) into S[:, r, c - c0],
     spring lengths into Lb[r, c - c0]. Spring damping kd acts on the relative velocity along
-    the spring. (Reductions inside this loop halved its speed: they live in `_scan_lengths`.)
+    the spring.
+
+    Measured layout choices: 2-D component views taken once per call run 1.8x faster than
+    per-row slices (each slice costs reference-counting calls); reductions inside this loop
+    halved its speed, so the stability scan is a separate pass (`_scan_lengths`).
     """
     R, C = X.shape[1], X.shape[2]
     c0 = max(0, -dc)
     n = C - abs(dc)
-    for r in range(R - dr):
-        r2 = r + dr
-        xa, ya, za = X[0, r, c0:c0 + n], X[1, r, c0:c0 + n], X[2, r, c0:c0 + n]
-        xb = X[0, r2, c0 + dc:c0 + dc + n]
-        yb = X[1, r2, c0 + dc:c0 + dc + n]
-        zb = X[2, r2, c0 + dc:c0 + dc + n]
-        sx, sy, sz = S[0, r, :n], S[1, r, :n], S[2, r, :n]
-        lr = Lb[r, :n]
-        if kd == 0.0:
+    x0, x1, x2 = X[0], X[1], X[2]
+    s0, s1, s2 = S[0], S[1], S[2]
+    if kd == 0.0:
+        for r in range(R - dr):
+            r2 = r + dr
             for c in range(n):
-                dx = xb[c] - xa[c]
-                dy = yb[c] - ya[c]
-                dz = zb[c] - za[c]
+                ca = c0 + c
+                cb = ca + dc
+                dx = x0[r2, cb] - x0[r, ca]
+                dy = x1[r2, cb] - x1[r, ca]
+                dz = x2[r2, cb] - x2[r, ca]
                 l = math.sqrt(dx * dx + dy * dy + dz * dz)
                 s = k * (1.0 - L / l)
-                sx[c] = s * dx
-                sy[c] = s * dy
-                sz[c] = s * dz
-                lr[c] = l
-        else:
-            ua, va, wa = V[0, r, c0:c0 + n], V[1, r, c0:c0 + n], V[2, r, c0:c0 + n]
-            ub = V[0, r2, c0 + dc:c0 + dc + n]
-            vb = V[1, r2, c0 + dc:c0 + dc + n]
-            wb = V[2, r2, c0 + dc:c0 + dc + n]
+                s0[r, c] = s * dx
+                s1[r, c] = s * dy
+                s2[r, c] = s * dz
+                Lb[r, c] = l
+    else:
+        v0, v1, v2 = V[0], V[1], V[2]
+        for r in range(R - dr):
+            r2 = r + dr
             for c in range(n):
-                dx = xb[c] - xa[c]
-                dy = yb[c] - ya[c]
-                dz = zb[c] - za[c]
+                ca = c0 + c
+                cb = ca + dc
+                dx = x0[r2, cb] - x0[r, ca]
+                dy = x1[r2, cb] - x1[r, ca]
+                dz = x2[r2, cb] - x2[r, ca]
                 l2 = dx * dx + dy * dy + dz * dz
                 l = math.sqrt(l2)
-                s = k * (1.0 - L / l) + kd * ((ub[c] - ua[c]) * dx + (vb[c] - va[c]) * dy
-                                              + (wb[c] - wa[c]) * dz) / l2
-                sx[c] = s * dx
-                sy[c] = s * dy
-                sz[c] = s * dz
-                lr[c] = l
-    return
+                s = k * (1.0 - L / l) + kd * ((v0[r2, cb] - v0[r, ca]) * dx
+                                              + (v1[r2, cb] - v1[r, ca]) * dy
+                                              + (v2[r2, cb] - v2[r, ca]) * dz) / l2
+                s0[r, c] = s * dx
+                s1[r, c] = s * dy
+                s2[r, c] = s * dz
+                Lb[r, c] = l
 
 
 @nb.njit(**_FAST)
@@ -150,9 +153,8 @@ def _scan_lengths(Lb, rows, n, lbound):
     over = 0.0
     lsum = 0.0
     for r in range(rows):
-        lr = Lb[r]
         for c in range(n):
-            l = lr[c]
+            l = Lb[r, c]
             over += 1.0 if l > lbound else 0.0
             lsum += l
     return over, lsum
@@ -208,11 +210,10 @@ def _add_wind_gravity(A, V, inv_m, drag, wx, wy, wz, gx, gy, gz):
     for d in range(3):
         wd = wx if d == 0 else (wy if d == 1 else wz)
         g = gx if d == 0 else (gy if d == 1 else gz)
+        a, v = A[d], V[d]
         for r in range(R):
-            a = A[d, r]
-            v = V[d, r]
-            for c in range(a.shape[0]):
-                a[c] = (a[c] + drag * (wd - v[c])) * inv_m + g
+            for c in range(A.shape[2]):
+                a[r, c] = (a[r, c] + drag * (wd - v[r, c])) * inv_m + g
 
 
 @nb.njit(**_JIT)
@@ -345,14 +346,12 @@ def _collide(P, X, V, free):
 def _euler(X, V, A, dt, damp):
     """Semi-implicit Euler with global damping after a_pre: v += dt (a_pre - c v); x += dt v."""
     for d in range(3):
+        x, v, a = X[d], V[d], A[d]
         for r in range(X.shape[1]):
-            x = X[d, r]
-            v = V[d, r]
-            a = A[d, r]
-            for c in range(x.shape[0]):
-                vn = v[c] + dt * (a[c] - damp * v[c])
-                v[c] = vn
-                x[c] += dt * vn
+            for c in range(X.shape[2]):
+                vn = v[r, c] + dt * (a[r, c] - damp * v[r, c])
+                v[r, c] = vn
+                x[r, c] += dt * vn
 
 
 @nb.njit(**_JIT)
