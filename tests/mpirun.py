@@ -10,8 +10,12 @@ from pathlib import Path
 MPIEXEC = Path(sys.executable).parent / "mpiexec"
 
 
-def mpiexec_available() -> bool:
-    return MPIEXEC.exists()
+def _launcher() -> str:
+    """The venv's mpiexec; its absence is a broken install, so it fails the test."""
+    if not MPIEXEC.exists():
+        raise AssertionError(f"{MPIEXEC} is missing: install the test extra "
+                             "(pip install -e '.[mpich,test]') so multi-rank tests can run")
+    return str(MPIEXEC)
 
 
 def run_mpi(n: int, args: list[str], timeout: float = 300, cwd: str | Path | None = None,
@@ -24,7 +28,7 @@ def run_mpi(n: int, args: list[str], timeout: float = 300, cwd: str | Path | Non
     full_env.setdefault("OMP_NUM_THREADS", "1")
     if env:
         full_env.update(env)
-    cmd = [str(MPIEXEC), "-n", str(n), sys.executable, "-m", "mpi4py", *args]
+    cmd = [_launcher(), "-n", str(n), sys.executable, "-m", "mpi4py", *args]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=cwd,
                           env=full_env)
     if check and proc.returncode != 0:

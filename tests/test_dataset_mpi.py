@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 from mpi4py import MPI
-from mpirun import mpiexec_available, run_swatch
+from mpirun import run_swatch
 
 from factory.scene import Scene
 from factory.shards import write_dummy_dataset
@@ -18,19 +18,6 @@ from learn.featfiles import FeatureData
 from learn.features import FEATURE_SETS, SPLIT_CODE, split_of
 
 FRACTIONS = "0.5,0.25,0.25"
-
-
-def _serial_only() -> None:
-    """pytest-mpi 0.6 runs unmarked tests too under `--with-mpi --only-mpi`: skip them there
-    (they launch their own mpiexec jobs, which cannot nest inside one)."""
-    if MPI.COMM_WORLD.Get_size() > 1:
-        pytest.skip("serial test: skipped in the in-process multi-rank pass")
-
-
-@pytest.fixture(autouse=True)
-def _skip_unmarked_under_mpi(request):
-    if request.node.get_closest_marker("mpi") is None:
-        _serial_only()
 
 
 def small_scenes() -> list[Scene]:
@@ -43,7 +30,6 @@ def small_scenes() -> list[Scene]:
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    _serial_only()
     path = tmp_path_factory.mktemp("ds") / "ds"
     write_dummy_dataset(path, small_scenes(), scenes_per_shard=2)
     return path
@@ -52,9 +38,6 @@ def dataset(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def runs(dataset, tmp_path_factory) -> dict[int, Path]:
     """The same pass on 1 (no mpiexec), 2 and 4 ranks."""
-    _serial_only()
-    if not mpiexec_available():
-        pytest.fail("the venv's mpiexec is missing: multi-rank tests cannot run")
     out = {}
     for n in (0, 2, 4):
         feats = tmp_path_factory.mktemp(f"feats{n}") / "f"

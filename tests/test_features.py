@@ -31,14 +31,6 @@ from learn.features import (
 EPS32 = np.finfo(np.float32).eps
 
 
-@pytest.fixture(autouse=True)
-def _serial_only():
-    """pytest-mpi 0.6 runs unmarked tests too under `--with-mpi --only-mpi`: skip them there."""
-    from mpi4py import MPI
-
-    if MPI.COMM_WORLD.Get_size() > 1:
-        pytest.skip("serial test: skipped in the in-process multi-rank pass")
-
 LAYOUTS = [(3, 3, "virtual"), (3, 3, "sentinel"), (5, 1, "virtual"), (5, 1, "sentinel"),
            (3, 1, "virtual"), (1, 3, "virtual"), (5, 3, "virtual"), (3, 5, "sentinel"),
            (7, 1, "virtual")]

@@ -12,16 +12,13 @@ from pathlib import Path
 
 import h5py
 import pytest
-from mpirun import MPIEXEC, mpiexec_available, run_swatch
+from mpirun import MPIEXEC, run_swatch
 
 from factory.shards import Dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "jobs" / "tiny.toml"
 TIMEOUT = 180
-
-needs_mpi = pytest.mark.skipif(not mpiexec_available(), reason="the venv's mpiexec is missing")
-
 
 def _hashes(d: Path) -> list[tuple[str, str]]:
     return [(s["name"], s["sha256"]) for s in json.loads((d / "dataset.json").read_text())
@@ -42,7 +39,6 @@ def serial_tiny(tmp_path_factory):
     return out
 
 
-@needs_mpi
 @pytest.mark.parametrize("n", [2, 4])
 def test_shards_byte_identical_for_any_rank_count(serial_tiny, tmp_path, n):
     out = tmp_path / f"tiny-{n}"
@@ -91,7 +87,7 @@ def test_verify_cli_and_damage_then_resume(serial_tiny, tmp_path):
     data = bytearray(p3.read_bytes())
     data[-5] ^= 0xFF
     p3.write_bytes(bytes(data))
-    n = 2 if mpiexec_available() else 0
+    n = 2
     proc = run_swatch(n, "verify", str(d), check=False, timeout=TIMEOUT)
     assert proc.returncode == 1
     assert "shard-00002.h5: truncated" in proc.stdout
@@ -116,7 +112,6 @@ def _slow_config(tmp_path: Path) -> Path:
     return _write(tmp_path / "slow.toml", text)
 
 
-@needs_mpi
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     cfg = _slow_config(tmp_path)
     ref = tmp_path / "ref"
@@ -147,7 +142,6 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     assert run_swatch(0, "verify", str(out), timeout=TIMEOUT).returncode == 0
 
 
-@needs_mpi
 def test_unstable_scenes_are_rejected_and_absent(tmp_path):
     text = TINY.read_text()
     text = text.replace("strain_limit = 0.1 ", "strain_limit = 0.0 ")
@@ -173,7 +167,6 @@ def test_unstable_scenes_are_rejected_and_absent(tmp_path):
     assert [sd.index for sd in ds] == sorted(accepted)
 
 
-@needs_mpi
 def test_failure_on_one_rank_ends_the_job_with_its_message(tmp_path):
     out = tmp_path / "broken"
     (out / "shard-00001.h5").mkdir(parents=True)  # the rename onto it must fail
@@ -187,8 +180,6 @@ def test_failure_on_one_rank_ends_the_job_with_its_message(tmp_path):
 
 @pytest.mark.parametrize("n", [0, 2])
 def test_config_errors_name_the_key(tmp_path, n):
-    if n and not mpiexec_available():
-        pytest.skip("the venv's mpiexec is missing")
     bad = _write(tmp_path / "bad.toml", TINY.read_text().replace("[wind]", "[wind]\nspeeed = 3"))
     proc = run_swatch(n, "generate", str(bad), "--out", str(tmp_path / "o"), check=False,
                       timeout=TIMEOUT)

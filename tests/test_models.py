@@ -21,11 +21,6 @@ from learn.linear import RidgeRegressor
 from learn.mlp import MLPRegressor
 from learn.store import FeatureSetMismatch, ModelError, load_model, save_model
 
-# pytest-mpi 0.6 with --with-mpi --only-mpi runs unmarked tests too (on every rank): these
-# serial tests (some launch their own mpiexec) run in the serial pass only.
-SERIAL_ONLY = pytest.mark.skipif(__import__("mpi4py.MPI").MPI.COMM_WORLD.Get_size() > 1,
-                                 reason="serial test; runs in the serial pass")
-pytestmark = SERIAL_ONLY
 FS = FEATURE_SETS["stencil-k5b1-bare"]  # 144 features
 OTHER_FS = FEATURE_SETS["study-k3b3"]
 

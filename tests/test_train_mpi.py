@@ -18,10 +18,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from mpirun import run_mpi, run_swatch  # noqa: E402
 
-# pytest-mpi 0.6 with --with-mpi --only-mpi runs unmarked tests too (on every rank): these
-# serial tests (some launch their own mpiexec) run in the serial pass only.
-SERIAL_ONLY = pytest.mark.skipif(__import__("mpi4py.MPI").MPI.COMM_WORLD.Get_size() > 1,
-                                 reason="serial test; runs in the serial pass")
 FS_NAME = "stencil-k5b1-bare"
 
 
@@ -99,13 +95,11 @@ def two_rank_fits():
     return json.loads(line[-1][7:])
 
 
-@SERIAL_ONLY
 def test_linear_two_ranks_equal_one_rank(two_rank_fits):
     assert two_rank_fits["size"] == 2
     assert two_rank_fits["linear_rel"] < 1e-8
 
 
-@SERIAL_ONLY
 @pytest.mark.parametrize("backend", ["gloo", "mpi"], ids=["gloo", "mpi4py"])  # not "mpi":
 # pytest-mpi would take a test with the keyword "mpi" for an MPI-only test and skip it
 def test_mlp_two_ranks_same_global_batch_match_one_rank(two_rank_fits, backend):
@@ -117,7 +111,6 @@ def test_mlp_two_ranks_same_global_batch_match_one_rank(two_rank_fits, backend):
     assert r[f"mlp_{backend}_pred_rel"] < 1e-4
 
 
-@SERIAL_ONLY
 def test_merged_forest_and_knn_on_two_ranks(two_rank_fits):
     r = two_rank_fits
     assert r["forest_trees"] == 5
@@ -140,7 +133,6 @@ def _feature_dir(path: Path):
     return FeatureData(path)
 
 
-@SERIAL_ONLY
 def test_swatch_train_under_mpiexec_matches_serial(tmp_path):
     from learn.store import load_model
     from learn.train import train_model
@@ -178,7 +170,6 @@ def test_swatch_train_under_mpiexec_matches_serial(tmp_path):
                                rtol=1e-12, atol=1e-12)
 
 
-@SERIAL_ONLY
 def test_a_failing_rank_ends_the_job_with_a_clear_error(tmp_path):
     feats = _feature_dir(tmp_path / "feats")
     proc = run_swatch(2, "train", str(feats.path), "--model", "knn", "--out",
