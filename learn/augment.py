@@ -43,6 +43,36 @@ def _train_states(feats, comm) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     return dict(sorted(merged.items()))
 
 
+def _train_frames(dataset, feats, comm, frame_stride: int):
+    """This rank's share of the train states: (scene data, physics, free mask, train
+    vertices, frame, x, v, t) per stored frame (every `frame_stride`-th), states in float64.
+
+    Scenes are split round-robin by rank over the train scenes known on every rank, so the
+    rows do not depend on which rank holds which feature rows.
+    """
+    from factory.solver import Physics
+
+    if isinstance(dataset, str | bytes) or hasattr(dataset, "__fspath__"):
+        from factory.shards import Dataset
+
+        dataset = Dataset(dataset)
+    states = _train_states(feats, comm)
+    missing = sorted(set(states) - set(int(i) for i in dataset.scene_indices))
+    if missing:
+        raise ValueError(f"dataset {dataset.path} lacks train scenes {missing[:8]} of the "
+                         f"feature directory {feats.path}: pass the dataset it was built from")
+    rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
+    for s in list(states)[rank::size]:
+        sd = dataset.read_scene(s)
+        scene, frames, verts = sd.scene, states[s][0][::int(frame_stride)], states[s][1]
+        ph = Physics(scene)
+        free = ~np.asarray(sd.pinned, bool)
+        for f in frames:
+            t = float(f) * scene.save_every * scene.dt
+            yield (sd, ph, free, verts, int(f), np.asarray(sd.x[f], np.float64),
+                   np.asarray(sd.v[f], np.float64), t)
+
+
 def exact_labels(physics, target: str, scene, x: np.ndarray, v: np.ndarray, t: float
                  ) -> np.ndarray:
     """The target `(V, 3)` at state (x, v, t), computed by the solver."""
@@ -66,42 +96,24 @@ def noisy_rows(dataset, feats, sigma: float, comm=None, copies: int = 1, frame_s
 
     `dataset` is a `factory.shards.Dataset` (or its path), `feats` a `FeatureData`.
     """
-    from factory.solver import Physics
 
     if not (np.isfinite(sigma) and sigma >= 0):
         raise ValueError(f"noise sigma must be a finite fraction of the spacing >= 0, "
                          f"got {sigma!r}")
     if int(copies) < 1 or int(frame_stride) < 1:
         raise ValueError(f"copies and frame_stride must be >= 1, got {copies}, {frame_stride}")
-    if isinstance(dataset, str | bytes) or hasattr(dataset, "__fspath__"):
-        from factory.shards import Dataset
-
-        dataset = Dataset(dataset)
     fs, target = feats.feature_set, feats.target
-    states = _train_states(feats, comm)
-    missing = sorted(set(states) - set(int(i) for i in dataset.scene_indices))
-    if missing:
-        raise ValueError(f"dataset {dataset.path} lacks train scenes {missing[:8]} of the "
-                         f"feature directory {feats.path}: pass the dataset it was built from")
-    rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
     Xs, Ys = [], []
-    for s in list(states)[rank::size]:
-        sd = dataset.read_scene(s)
-        scene, frames, verts = sd.scene, states[s][0][::int(frame_stride)], states[s][1]
-        ph = Physics(scene)
-        free = ~np.asarray(sd.pinned, bool)
-        for f in frames:
-            x0 = np.asarray(sd.x[f], np.float64)
-            v0 = np.asarray(sd.v[f], np.float64)
-            t = float(f) * scene.save_every * scene.dt
-            for c in range(int(copies)):
-                rng = np.random.default_rng([int(seed), int(s), int(f), c])
-                x = x0.copy()
-                x[free] += sigma * scene.spacing * rng.standard_normal((int(free.sum()), 3))
-                y = exact_labels(ph, target, scene, x, v0, t)
-                X = fs.compute(x, v0, scene, sd.pinned, t=t)
-                Xs.append(np.asarray(X[verts], np.float32))
-                Ys.append(np.asarray(y[verts], np.float32))
+    for sd, ph, free, verts, f, x0, v0, t in _train_frames(dataset, feats, comm, frame_stride):
+        scene = sd.scene
+        for c in range(int(copies)):
+            rng = np.random.default_rng([int(seed), int(sd.index), f, c])
+            x = x0.copy()
+            x[free] += sigma * scene.spacing * rng.standard_normal((int(free.sum()), 3))
+            y = exact_labels(ph, target, scene, x, v0, t)
+            X = fs.compute(x, v0, scene, sd.pinned, t=t)
+            Xs.append(np.asarray(X[verts], np.float32))
+            Ys.append(np.asarray(y[verts], np.float32))
     if not Xs:
         return np.zeros((0, fs.n_features), np.float32), np.zeros((0, 3), np.float32)
     return np.concatenate(Xs), np.concatenate(Ys)
@@ -118,7 +130,6 @@ def pushforward_rows(dataset, feats, model, steps: int, comm=None, frame_stride:
     to correct the drift its own errors cause. Rollouts that go non-finite are dropped there.
     Targets a_pre and a_post only (dv_K models step K solver steps at once).
     """
-    from factory.solver import Physics
 
     tg = parse_target(feats.target)
     if tg.kind == "dv":
@@ -127,35 +138,22 @@ def pushforward_rows(dataset, feats, model, steps: int, comm=None, frame_stride:
     if int(steps) < 1 or int(frame_stride) < 1:
         raise ValueError(f"pushforward steps and frame_stride must be >= 1, got {steps}, "
                          f"{frame_stride}")
-    if isinstance(dataset, str | bytes) or hasattr(dataset, "__fspath__"):
-        from factory.shards import Dataset
-
-        dataset = Dataset(dataset)
     fs = feats.feature_set
-    states = _train_states(feats, comm)
-    rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
     Xs, Ys = [], []
-    for s in list(states)[rank::size]:
-        sd = dataset.read_scene(s)
-        scene, frames, verts = sd.scene, states[s][0][::int(frame_stride)], states[s][1]
-        ph = Physics(scene)
-        free = ~np.asarray(sd.pinned, bool)
-        for f in frames:
-            x = np.asarray(sd.x[f], np.float64)
-            v = np.asarray(sd.v[f], np.float64)
-            t = float(f) * scene.save_every * scene.dt
-            for _ in range(int(steps)):
-                a = ph.accel_pre(x, v, t)  # pinned rows: unused by the integrator
-                pred = model.predict(fs.compute(x, v, scene, sd.pinned, t=t)[free])
-                a[free] = pred + (scene.damping * v[free] if tg.kind == "a_post" else 0.0)
-                x, v = ph.step(x, v, a, t)
-                t += scene.dt
-                if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v))):
-                    break
-                Xs.append(np.asarray(fs.compute(x, v, scene, sd.pinned, t=t)[verts],
-                                      np.float32))
-                Ys.append(np.asarray(exact_labels(ph, tg.name, scene, x, v, t)[verts],
-                                     np.float32))
+    for sd, ph, free, verts, _, x, v, t in _train_frames(dataset, feats, comm, frame_stride):
+        scene = sd.scene
+        for _ in range(int(steps)):
+            a = ph.accel_pre(x, v, t)  # pinned rows: unused by the integrator
+            pred = model.predict(fs.compute(x, v, scene, sd.pinned, t=t)[free])
+            a[free] = pred + (scene.damping * v[free] if tg.kind == "a_post" else 0.0)
+            x, v = ph.step(x, v, a, t)
+            t += scene.dt
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v))):
+                break
+            Xs.append(np.asarray(fs.compute(x, v, scene, sd.pinned, t=t)[verts],
+                                  np.float32))
+            Ys.append(np.asarray(exact_labels(ph, tg.name, scene, x, v, t)[verts],
+                                 np.float32))
     if not Xs:
         return np.zeros((0, fs.n_features), np.float32), np.zeros((0, 3), np.float32)
     return np.concatenate(Xs), np.concatenate(Ys)

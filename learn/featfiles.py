@@ -328,6 +328,22 @@ class FeatureData:
             if not (self.path / s["name"]).is_file():
                 raise FeatureFileError(f"{self.path / s['name']}: listed in {fj} but missing")
 
+    def split_scenes(self, split: str = "train") -> list[int]:
+        """The scene ids of one split, as the feature pass recorded them."""
+        return sorted(int(i) for i in self.meta.get("splits", {}).get(split, []))
+
+    def require_scenes(self, dataset, split: str = "train") -> list[int]:
+        """The split's scenes, checked to be in `dataset` (the source of the features)."""
+        scenes = self.split_scenes(split)
+        if not scenes:
+            raise ValueError(f"{self.path}: no {split}-split scenes recorded")
+        missing = sorted(set(scenes) - set(int(i) for i in dataset.scene_indices))
+        if missing:
+            raise ValueError(f"dataset {dataset.path} lacks {split} scenes {missing[:8]} of the "
+                             f"feature directory {self.path}: pass the dataset it was built "
+                             f"from")
+        return scenes
+
     @property
     def n_features(self) -> int:
         return self.feature_set.n_features

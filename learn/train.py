@@ -266,27 +266,33 @@ def params_from_args(args: argparse.Namespace) -> dict:
     return params
 
 
+def run(args: argparse.Namespace, comm) -> LoadedModel:
+    """Train what parsed `swatch train` arguments ask for (extra attributes are ignored)."""
+    params = params_from_args(args)
+    res = train_model(args.feats, args.model, params, args.out, comm, noise=args.noise,
+                      dataset=args.dataset, noise_copies=args.noise_copies,
+                      noise_frame_stride=args.noise_frame_stride, seed=args.seed,
+                      max_rows=args.max_rows, threads=args.threads,
+                      pushforward=args.pushforward,
+                      pushforward_rounds=args.pushforward_rounds,
+                      pushforward_epochs=args.pushforward_epochs,
+                      pushforward_stride=args.pushforward_stride)
+    if comm.Get_rank() == 0:
+        print(json.dumps({"model": str(args.out), "kind": args.model,
+                          "val": res.meta["metrics"]["val"],
+                          "seconds": res.meta["training"]["seconds"],
+                          "ranks": comm.Get_size()}))
+    return res
+
+
 def main(argv: list[str] | None = None) -> int:
     from swatch.mpi import abort_on_error, rank_env_threads, world
 
     rank_env_threads()
     args = build_parser().parse_args(argv)
-    params = params_from_args(args)
     comm = world()
     with abort_on_error(comm):
-        res = train_model(args.feats, args.model, params, args.out, comm, noise=args.noise,
-                          dataset=args.dataset, noise_copies=args.noise_copies,
-                          noise_frame_stride=args.noise_frame_stride, seed=args.seed,
-                          max_rows=args.max_rows, threads=args.threads,
-                          pushforward=args.pushforward,
-                          pushforward_rounds=args.pushforward_rounds,
-                          pushforward_epochs=args.pushforward_epochs,
-                          pushforward_stride=args.pushforward_stride)
-        if comm.Get_rank() == 0:
-            print(json.dumps({"model": str(args.out), "kind": args.model,
-                              "val": res.meta["metrics"]["val"],
-                              "seconds": res.meta["training"]["seconds"],
-                              "ranks": comm.Get_size()}))
+        run(args, comm)
     return 0
 
 

@@ -113,9 +113,7 @@ def run_dagger(model_dir: str | Path, feats_path: str | Path, dataset, rounds: i
         say("dagger: note: the retrained models do not repeat the noise injection")
     feats0 = FeatureData(feats_path)
     if scenes is None:
-        scenes = sorted(int(s) for s in feats0.meta.get("splits", {}).get("train", []))
-        if not scenes:
-            raise ValueError(f"{feats_path}: no train-split scenes recorded to roll out on")
+        scenes = feats0.require_scenes(ds)
     work = Path(work_dir) if work_dir is not None else model_dir.parent / (
         model_dir.name + ".dagger")
     agg = work / "features"
