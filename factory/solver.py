@@ -193,14 +193,21 @@ def _max_stretch(X, h):
 
 
 @nb.njit(**_JIT)
-def _wind_velocity(P, t, out):
+def _wind_velocity(P, t):
+    """The wind velocity w(t) as three floats (no allocation in the step loop)."""
     mode = P[WIND]
+    if mode == 0.0:
+        return 0.0, 0.0, 0.0
     g = 1.0
     if mode == 2.0:
         w = 2.0 * math.pi * P[GUST_F] * t
         g = 1.0 + P[GUST_A] * (0.6 * math.sin(w) + 0.4 * math.sin(2.7 * w + 1.3))
-    for d in range(3):
-        out[d] = P[WX + d] * g if mode > 0.0 else 0.0
+    return P[WX] * g, P[WY] * g, P[WZ] * g
+
+
+def wind_velocity(scene: Scene, t: float) -> np.ndarray:
+    """The scene's wind velocity at time t, by the solver's own formula (for learned models)."""
+    return np.array(_wind_velocity(pack_params(scene), float(t)))
 
 
 @nb.njit(**_FAST)
@@ -244,10 +251,9 @@ def _accel_pre(X, V, P, t, A, S, Lb):
         elif st == OVERSTRETCHED and status == OK:
             status = OVERSTRETCHED
     inv_m = 1.0 / P[MASS]
-    w = np.empty(3)
-    _wind_velocity(P, t, w)
+    wx, wy, wz = _wind_velocity(P, t)
     drag = P[WDRAG] if P[WIND] > 0.0 else 0.0
-    _add_wind_gravity(A, V, inv_m, drag, w[0], w[1], w[2], P[GX], P[GY], P[GZ])
+    _add_wind_gravity(A, V, inv_m, drag, wx, wy, wz, P[GX], P[GY], P[GZ])
     return status
 
 

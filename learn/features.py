@@ -467,7 +467,7 @@ def _check_state(x: np.ndarray, v: np.ndarray, scene: Scene) -> None:
 
 def wind_extras(scene: Scene, times: np.ndarray) -> np.ndarray:
     """The wind columns for each time: `(T, 4)` = ((drag/m) w(t), drag/m), zero without wind."""
-    from factory.reference import wind_velocity
+    from factory.solver import wind_velocity
 
     times = np.atleast_1d(np.asarray(times, dtype=np.float64))
     out = np.zeros((times.shape[0], 4))

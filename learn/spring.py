@@ -30,10 +30,9 @@ Saved as `model.json` (kind "spring", target "a_pre", basis, fit record) + `weig
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,6 +41,8 @@ import numpy as np
 
 from factory import cloth
 from factory.scene import Scene
+from factory.solver import wind_velocity
+from swatch.atomic import write_bytes_atomic, write_json_atomic
 
 FORMAT_VERSION = 1
 N_OFFSETS = len(cloth.STENCILS)
@@ -117,13 +118,17 @@ def _stencil_counts(scene: Scene) -> list[int]:
     return [(R - dr) * (C - abs(dc)) for _, dr, dc, _ in cloth.STENCILS]
 
 
-def wind_velocity(scene: Scene, t: float) -> np.ndarray:
-    """The scene's wind velocity at time t (the solver's own formula)."""
-    from factory.solver import _wind_velocity, pack_params
-
-    out = np.zeros(3)
-    _wind_velocity(pack_params(scene), float(t), out)
-    return out
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def _geometry(x, v, a, b, rest):
+    """One spring a -> b: separation d, 1/|d|, stretch e = |d|/L - 1, stretch rate."""
+    dx = x[b, 0] - x[a, 0]
+    dy = x[b, 1] - x[a, 1]
+    dz = x[b, 2] - x[a, 2]
+    l = math.sqrt(dx * dx + dy * dy + dz * dz)
+    inv = 1.0 / l
+    ed = ((v[b, 0] - v[a, 0]) * dx + (v[b, 1] - v[a, 1]) * dy
+          + (v[b, 2] - v[a, 2]) * dz) * inv / rest
+    return dx, dy, dz, inv, l / rest - 1.0, ed
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -134,16 +139,8 @@ def _spring_terms(x, v, si, sj, rest, powers):
     E = np.empty(n)
     ED = np.empty(n)
     for s in range(n):
-        a, b = si[s], sj[s]
-        dx = x[b, 0] - x[a, 0]
-        dy = x[b, 1] - x[a, 1]
-        dz = x[b, 2] - x[a, 2]
-        l = math.sqrt(dx * dx + dy * dy + dz * dz)
-        inv = 1.0 / l
+        dx, dy, dz, inv, E[s], ED[s] = _geometry(x, v, si[s], sj[s], rest[s])
         U[s, 0], U[s, 1], U[s, 2] = dx * inv, dy * inv, dz * inv
-        E[s] = l / rest[s] - 1.0
-        ED[s] = ((v[b, 0] - v[a, 0]) * dx + (v[b, 1] - v[a, 1]) * dy
-                 + (v[b, 2] - v[a, 2]) * dz) * inv / rest[s]
     return U, E, ED
 
 
@@ -153,14 +150,7 @@ def _apply(x, v, si, sj, rest, group, kscale, dscale, lscale, powers, W, WKD, WD
     nP = powers.shape[0]
     for s in range(si.shape[0]):
         a, b = si[s], sj[s]
-        dx = x[b, 0] - x[a, 0]
-        dy = x[b, 1] - x[a, 1]
-        dz = x[b, 2] - x[a, 2]
-        l = math.sqrt(dx * dx + dy * dy + dz * dz)
-        inv = 1.0 / l
-        e = l / rest[s] - 1.0
-        ed = ((v[b, 0] - v[a, 0]) * dx + (v[b, 1] - v[a, 1]) * dy
-              + (v[b, 2] - v[a, 2]) * dz) * inv / rest[s]
+        dx, dy, dz, inv, e, ed = _geometry(x, v, a, b, rest[s])
         g = group[s]
         fe = 0.0
         ep = 1.0
@@ -319,21 +309,16 @@ class SpringLaw:
     # ------------------------------------------------------------------ save / load
     def save(self, path: str | Path, meta: dict | None = None) -> Path:
         path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path, suffix=".npz")
-        os.close(fd)
-        np.savez(tmp, coef=np.asarray(self.coef_, dtype=np.float64))
-        digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
-        os.replace(tmp, path / "weights.npz")
+        buf = io.BytesIO()
+        np.savez(buf, coef=np.asarray(self.coef_, dtype=np.float64))
+        data = buf.getvalue()
+        write_bytes_atomic(path / "weights.npz", data)
         doc = {"format_version": FORMAT_VERSION, "kind": "spring", "target": "a_pre",
                "basis": self.basis.to_dict(), "weights": "weights.npz",
-               "weights_sha256": digest, "fit": self.fit_info,
+               "weights_sha256": hashlib.sha256(data).hexdigest(), "fit": self.fit_info,
                "coef": [float(c) for c in self.coef_]}
         doc.update(meta or {})
-        fd, tmp = tempfile.mkstemp(dir=path, suffix=".json")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(doc, fh, indent=1)
-        os.replace(tmp, path / "model.json")
+        write_json_atomic(path / "model.json", doc, sort_keys=False)
         return path
 
     @classmethod
