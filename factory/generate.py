@@ -26,7 +26,7 @@ from mpi4py import MPI
 
 from factory import shards as sh
 from factory.config import ConfigError, DatasetConfig, load_config, sample_scene
-from swatch.mpi import WorkCounter, abort_on_error, rank_env_threads, world
+from swatch.mpi import WorkCounter, abort_on_error, collective_error, rank_env_threads, world
 
 
 class Progress:
@@ -257,10 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             cfg = effective_config(args.config, args.seed, args.scenes, args.scenes_per_shard)
             res = generate(cfg, args.out, comm, progress=not args.no_progress,
                            overwrite=args.overwrite)
-        except (ConfigError, sh.DatasetError) as e:  # same on every rank: no abort needed
-            if rank == 0:
-                print(f"swatch generate: error: {e}", file=sys.stderr)
-            return 2
+        except (ConfigError, sh.DatasetError) as e:  # the same on every rank
+            return collective_error(comm, "generate", e)
         if rank == 0:
             if args.json:
                 d = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(res).items()}

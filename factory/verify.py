@@ -12,7 +12,7 @@ import argparse
 import sys
 
 from factory.shards import Dataset, DatasetError, verify_shard
-from swatch.mpi import abort_on_error, dynamic_items, world
+from swatch.mpi import abort_on_error, collective_error, collective_exit, dynamic_items, world
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,9 +36,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             ds = Dataset(args.dataset)
         except (DatasetError, ValueError, KeyError) as e:  # every rank sees the same error
-            if rank == 0:
-                print(f"swatch verify: error: {e}", file=sys.stderr)
-            return 2
+            return collective_error(comm, "verify", e)
         mine = []
         for k in dynamic_items(comm, len(ds.shards)):
             p = verify_shard(ds.path, ds.shards[k], ds.config, deep=args.deep)
@@ -56,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{ds.path}: {status}: {len(ds.shards)} shards, {len(ds)} scenes, "
                       f"{len(ds.rejected)} rejected")
         bad = comm.bcast(bad, root=0)
-    return 1 if bad else 0
+    return collective_exit(comm, 1 if bad else 0)
 
 
 if __name__ == "__main__":

@@ -257,7 +257,7 @@ def _fractions(text: str | None):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from swatch.mpi import abort_on_error, rank_env_threads, world
+    from swatch.mpi import abort_on_error, collective_error, rank_env_threads, world
 
     rank_env_threads()
     args = build_parser().parse_args(argv)
@@ -268,10 +268,7 @@ def main(argv: list[str] | None = None) -> int:
                                args.max_per_scene, _fractions(args.split_fractions),
                                args.split_seed, args.include_pinned)
     except (ValueError, OSError, RuntimeError, KeyError) as exc:
-        # the same on every rank: a clean exit everywhere, no abort
-        if rank == 0:
-            print(f"swatch features: error: {exc}", file=sys.stderr)
-        return 2
+        return collective_error(comm, "features", exc)  # the same on every rank
     with abort_on_error(comm):
         t0 = time.perf_counter()
         try:

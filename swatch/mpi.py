@@ -50,6 +50,29 @@ def abort_on_error(comm: MPI.Comm) -> Iterator[None]:
         comm.Abort(1)
 
 
+def collective_exit(comm: MPI.Comm, code: int) -> int:
+    """Return exit `code`, which every rank reached alike, without losing rank 0's output.
+
+    Under `python -m mpi4py` a non-zero exit calls `Abort`, which kills every rank at once: a
+    rank that got there first could kill rank 0 before the launcher forwarded what it printed
+    (seen in CI). So on failure all ranks flush, meet, and wait the `abort_on_error` grace.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if code and comm.Get_size() > 1:
+        comm.Barrier()
+        time.sleep(ABORT_GRACE)
+    return code
+
+
+def collective_error(comm: MPI.Comm, command: str, exc: BaseException, code: int = 2) -> int:
+    """Report an error every rank hit alike (a bad config, a missing dataset): rank 0 prints
+    one line, the others stay quiet, and all return `code` through `collective_exit`."""
+    if comm.Get_rank() == 0:
+        print(f"swatch {command}: error: {exc}", file=sys.stderr)
+    return collective_exit(comm, code)
+
+
 class WorkCounter:
     """A shared counter: `next()` returns 0, 1, 2, ... across all ranks, each value once.
 

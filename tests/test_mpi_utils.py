@@ -57,3 +57,23 @@ def test_exception_on_one_rank_ends_the_job_with_its_message(tmp_path):
     proc = run_mpi(2, [str(script)], timeout=60, check=False)
     assert proc.returncode != 0
     assert "disk full on rank one" in proc.stderr and "[rank 1/2]" in proc.stderr
+
+
+def test_an_error_every_rank_hits_is_printed_once_even_if_rank_zero_is_late(tmp_path):
+    """Rank 1 gets there first; its non-zero exit aborts the job, but not before rank 0's
+    one-line message is out (without the meeting in `collective_exit` it is lost)."""
+    script = tmp_path / "late.py"
+    script.write_text(textwrap.dedent("""
+        import sys, time
+        from mpi4py import MPI
+        from swatch.mpi import collective_error
+        comm = MPI.COMM_WORLD
+        if comm.rank == 0:
+            time.sleep(0.5)
+            print("rank 0 result line")
+        sys.exit(collective_error(comm, "demo", ValueError("bad key: wind.speeed")))
+    """))
+    proc = run_mpi(2, [str(script)], timeout=60, check=False)
+    assert proc.returncode == 2
+    assert proc.stderr.count("swatch demo: error: bad key: wind.speeed") == 1
+    assert "rank 0 result line" in proc.stdout
