@@ -426,9 +426,10 @@ def to_soa(a: np.ndarray, rows: int, cols: int) -> np.ndarray:
 
 
 def from_soa(a: np.ndarray) -> np.ndarray:
-    """`(..., 3, rows, cols)` -> `(..., V, 3)`."""
-    lead = a.shape[:-3]
-    return np.moveaxis(a, -3, -1).reshape(*lead, -1, 3)
+    """`(..., 3, rows, cols)` -> `(..., V, 3)` (a view; `transpose`, because `np.moveaxis`
+    costs 3 us of argument handling per call, which dominated small rollouts' steps)."""
+    n = a.ndim
+    return a.transpose(*range(n - 3), n - 2, n - 1, n - 3).reshape(*a.shape[:-3], -1, 3)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,9 @@ is non-finite.
 
 Cost: CPU time (`time.process_time`) of the model's part of the loop only (prediction,
 conversion, boundary physics, integration), excluding the ground-truth stepping and the
-checks, so `cost` is what the model would cost in a simulator.
+checks, so `cost` is what the model would cost in a simulator. Kernels are compiled before
+the clock starts (`_warm_up`), so the first rollout of a process is not charged
+for numba's compilation.
 """
 
 from __future__ import annotations
@@ -138,6 +140,23 @@ def start_state(scene, scene_data, start_frame: int, exact: bool
     return tr.x[-1].copy(), tr.v[-1].copy()
 
 
+def _warm_up(model: RolloutModel, phys: Physics, scene, pinned: np.ndarray, x: np.ndarray,
+             v: np.ndarray, t: float) -> None:
+    """Compile the solver's and the model's kernels before the clock runs.
+
+    Otherwise numba's compilation (seconds on a fresh cache) or cache loading counts in the
+    first rollout's `cost`. The model predicts once through a separate binding, on copies, so
+    per-rollout state of the timed binding (counters, buffers) is untouched.
+    """
+    with np.errstate(all="ignore"):
+        a = phys.accel_pre(x, v, t)
+        x1, v1 = phys.step(x.copy(), v.copy(), a, t)
+        phys.max_stretch(x1)
+        predict = model.bind(scene, pinned)
+        predict(x.copy(), v.copy(), t)  # the start state's layout
+        predict(x1, v1, t)  # and the layout of every stepped state (the solver's views)
+
+
 def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int = 1000, *,
             every: int = 10, boundary_layers: int = 0, exact_start: bool = True,
             keep_frames: bool = True) -> RolloutResult:
@@ -173,6 +192,7 @@ def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int 
     s0 = start_frame * scene.save_every
     n_stored = scene_data.x.shape[0]
 
+    _warm_up(model, phys, scene, pinned, x, v, s0 * dt)
     predict = model.bind(scene, pinned)
     kind, K = model.target, max(1, int(model.k_steps))
     if kind not in ("a_pre", "a_post", "dv"):

@@ -275,3 +275,62 @@ def test_knn_k1_replays_its_training_scene(tmp_path):
     # the cloth really moved: holding the start state would score far worse
     hold = metrics.rel_rmse(sd.x[0], sd.x[500], ~sd.pinned, scene.width)
     assert hold > 100 * res.rmse.max()
+
+
+# ------------------------------------------------------------------ cost excludes compilation
+_NO_JIT_IN_LOOP = """
+import sys
+import numba
+import numpy as np
+import factory.solver, learn.features, learn.spring
+from factory.shards import Dataset
+from factory.solver import Physics
+from rollout import engine
+from rollout.models import load_rollout_model
+
+def signatures():
+    return {(m.__name__, n): len(f.signatures) for m in (factory.solver, learn.features,
+            learn.spring) for n, f in vars(m).items()
+            if isinstance(f, numba.core.registry.CPUDispatcher)}
+
+sd = Dataset(sys.argv[1]).read_scene(0)
+for spec in sys.argv[2:]:
+    model = load_rollout_model(spec)
+    phys = Physics(sd.scene)
+    x, v = engine.start_state(sd.scene, sd, 0, True)
+    before = signatures()
+    engine._warm_up(model, phys, sd.scene, phys.pinned, x, v, 0.0)
+    warm = signatures()
+    engine.rollout(model, sd, n_steps=30, every=10)
+    after = signatures()
+    assert warm != before, (spec, "the warm-up compiled nothing")
+    grown = {k: (warm[k], after[k]) for k in after if after[k] != warm[k]}
+    assert not grown, (spec, "compiled inside the timed loop", grown)
+print("OK")
+"""
+
+
+def test_rollout_cost_never_includes_numba_compilation(tmp_path):
+    """The warm-up compiles every kernel the timed loop uses, including the layouts of the
+    solver's stepped states: checked in a fresh process, where nothing is compiled yet."""
+    import subprocess
+    import sys
+
+    from learn.dataset import run_pass
+    from learn.spring import train_spring
+    from learn.train import train_model
+    from swatch.mpi import world
+
+    ds = write_dummy_dataset(tmp_path / "ds", [STILL, BUSY], scenes_per_shard=2)
+    run_pass(ds.path, tmp_path / "feats", world(), set_name="stencil-k5b1-wind",
+             split_fractions={"train": 1.0, "val": 0.0, "test": 0.0})
+    train_model(tmp_path / "feats", "linear", {}, tmp_path / "lin", None, log=lambda *a: None)
+    train_spring(ds, tmp_path / "spring", None)
+    script = tmp_path / "nojit.py"
+    script.write_text(_NO_JIT_IN_LOOP)
+    proc = subprocess.run([sys.executable, str(script), str(ds.path), "physics",
+                           str(tmp_path / "lin"), str(tmp_path / "spring")],
+                          capture_output=True, text=True, timeout=300,
+                          env={**__import__("os").environ,
+                               "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")})
+    assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-3000:]
