@@ -163,6 +163,10 @@ class FeatureSet:
         """
         return compute_features(self, x, v, scene, pinned, t=t)
 
+    def bind(self, scene: Scene, pinned: np.ndarray | None = None) -> BoundFeatures:
+        """This set for one scene, for many evaluations (`BoundFeatures`)."""
+        return BoundFeatures(self, scene, pinned)
+
 
 #: The registry of named feature sets (name -> FeatureSet). Bump `version` when a set changes.
 FEATURE_SETS: dict[str, FeatureSet] = {
@@ -511,6 +515,89 @@ def constant_extras(fs: FeatureSet, scene: Scene, pinned: np.ndarray | None = No
     return np.ascontiguousarray(np.concatenate(cols, axis=1)) if cols else np.zeros((V, 0))
 
 
+@dataclass(frozen=True)
+class SceneLayout:
+    """What the feature kernel needs of one (feature set, scene) besides the state: box
+    offsets, virtual-vertex offsets, rest layout, constant extras and scratch tables. Built once
+    per scene so repeated evaluations (a rollout's steps) pay only for the kernel."""
+
+    fs: FeatureSet
+    scene: Scene
+    dr: np.ndarray
+    dc: np.ndarray
+    off: np.ndarray
+    lay: np.ndarray
+    const: np.ndarray
+    S: np.ndarray
+    M: np.ndarray
+
+    @classmethod
+    def build(cls, fs: FeatureSet, scene: Scene, pinned: np.ndarray | None = None
+              ) -> SceneLayout:
+        R, C = scene.rows, scene.cols
+        boxes = fs.boxes()
+        dr = np.array([i * fs.b for i, _ in boxes], dtype=np.int64)
+        dc = np.array([j * fs.b for _, j in boxes], dtype=np.int64)
+        off = np.zeros((len(boxes), 6))
+        if fs.edge == "virtual":
+            lay = layout_positions(scene)
+            e_col, e_row = layout_axes(scene)
+            off[:, :3] = scene.spacing * (dc[:, None] * e_col + dr[:, None] * e_row)
+        else:
+            lay = np.zeros((R * C, 3))
+        pad = (fs.k // 2) * fs.b
+        return cls(fs, scene, dr, dc, off, lay, constant_extras(fs, scene, pinned),
+                   np.empty((R + 1, C + 1, 6)), np.empty((R + 2 * pad, C + 2 * pad, 8)))
+
+    def rows(self, xs: np.ndarray, vs: np.ndarray, frames: np.ndarray, verts: np.ndarray,
+             out: np.ndarray) -> None:
+        """The kernel on checked inputs (frames ascending): every column but the wind's."""
+        fs, sc = self.fs, self.scene
+        _feature_rows(xs, vs, self.lay, sc.rows, sc.cols, fs.k, fs.b, fs.edge == "virtual",
+                      self.dr, self.dc, self.off, fs.own_velocity, self.const, frames, verts,
+                      self.S, self.M, out)
+
+
+class BoundFeatures:
+    """`fs` bound to one scene: `(x, v, t) -> (V, n)` float32 features of one state.
+
+    Equal to `fs.compute(x, v, scene, pinned, t=t)`, without rebuilding the per-scene layout
+    and extras on every call: at 10x10 that setup was 85% of a call (84 us of which the
+    kernel took 13), which made it the learned rollout's largest per-step overhead.
+    """
+
+    def __init__(self, fs: FeatureSet, scene: Scene, pinned: np.ndarray | None = None):
+        self.fs, self.scene = fs, scene
+        self.layout = SceneLayout.build(fs, scene, pinned)
+        V = scene.rows * scene.cols
+        self._frames = np.zeros(V, dtype=np.int64)
+        self._verts = np.arange(V, dtype=np.int64)
+        self._drag_m = (scene.wind_drag / scene.mass
+                        if scene.wind != "off" and scene.wind_drag > 0 else 0.0)
+
+    def __call__(self, x: np.ndarray, v: np.ndarray, t: float | None = None) -> np.ndarray:
+        from factory.solver import wind_velocity
+
+        fs, V = self.fs, self._verts.shape[0]
+        x, v = np.asarray(x), np.asarray(v)
+        if x.shape != (V, 3) or v.shape != (V, 3):
+            raise FeatureError(f"x {x.shape} / v {v.shape}: scene {self.scene.index} "
+                               f"({self.scene.rows}x{self.scene.cols}) needs ({V}, 3)")
+        out = np.empty((V, fs.n_features), dtype=np.float32)
+        self.layout.rows(x[None], v[None], self._frames, self._verts, out)
+        if fs.wind:
+            if t is None or not np.isfinite(t):
+                raise FeatureError(f"feature set {fs.name} includes wind: pass the state's "
+                                   f"time t (got {t!r})")
+            n = fs.n_features
+            if self._drag_m:
+                out[:, n - 4:n - 1] = self._drag_m * np.asarray(wind_velocity(self.scene, t))
+                out[:, n - 1] = self._drag_m
+            else:
+                out[:, n - 4:] = 0.0
+        return out
+
+
 def compute_rows(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
                  pinned: np.ndarray | None, frames: np.ndarray, verts: np.ndarray,
                  out: np.ndarray | None = None, times: np.ndarray | None = None
@@ -540,25 +627,8 @@ def compute_rows(fs: FeatureSet, x: np.ndarray, v: np.ndarray, scene: Scene,
     elif out.shape != (n, fs.n_features) or out.dtype != np.float32:
         raise FeatureError(f"out has shape {out.shape} {out.dtype}; need "
                            f"{(n, fs.n_features)} float32")
-    R, C = scene.rows, scene.cols
-    V = R * C
-    virtual = fs.edge == "virtual"
-    boxes = fs.boxes()
-    dr = np.array([i * fs.b for i, _ in boxes], dtype=np.int64)
-    dc = np.array([j * fs.b for _, j in boxes], dtype=np.int64)
-    off = np.zeros((len(boxes), 6))
-    if virtual:
-        lay = layout_positions(scene)
-        e_col, e_row = layout_axes(scene)
-        off[:, :3] = scene.spacing * (dc[:, None] * e_col + dr[:, None] * e_row)
-    else:
-        lay = np.zeros((V, 3))
-    const = constant_extras(fs, scene, pinned)
-    pad = (fs.k // 2) * fs.b
-    S = np.empty((R + 1, C + 1, 6))
-    M = np.empty((R + 2 * pad, C + 2 * pad, 8))
-    _feature_rows(x, v, lay, R, C, fs.k, fs.b, virtual, dr, dc, off, fs.own_velocity, const,
-                  frames, verts, S, M, out)
+    L = SceneLayout.build(fs, scene, pinned)
+    L.rows(x, v, frames, verts, out)
     ts = frame_times(fs, scene, x.shape[0], times)
     if ts is not None:
         out[:, fs.n_features - 4:] = wind_extras(scene, ts)[frames]

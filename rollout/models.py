@@ -78,11 +78,11 @@ class LearnedModel(RolloutModel):
         self.feature_set = loaded.feature_set
 
     def bind(self, scene: Scene, pinned: np.ndarray) -> Predictor:
-        fs, predict = self.feature_set, self.loaded.predict
-        pinned = np.asarray(pinned, dtype=bool)
+        features = self.feature_set.bind(scene, np.asarray(pinned, dtype=bool))
+        predict = self.loaded.predict
 
         def predictor(x: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
-            return np.asarray(predict(fs.compute(x, v, scene, pinned, t=t)), dtype=np.float64)
+            return np.asarray(predict(features(x, v, t)), dtype=np.float64)
 
         return predictor
 

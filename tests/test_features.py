@@ -83,6 +83,29 @@ def test_batched_equals_per_frame():
             assert np.array_equal(batch[f], fs.compute(x[f], v[f], scene, t=t))
 
 
+@pytest.mark.parametrize("wind", ["off", "constant", "gusty"])
+def test_features_bound_to_a_scene_equal_compute(wind):
+    """The rollout's per-scene binding gives the same bits as `compute`, state after state,
+    for every registered set, pinned layout and wind (wind columns at each state's time)."""
+    scene = Scene(rows=7, cols=6, pin="one_corner", orientation="tilted", tilt=0.3, wind=wind,
+                  wind_velocity=(1.0, 0.5, 0.0), wind_drag=0.003, gust_amplitude=0.6,
+                  gust_frequency=2.0)
+    pinned = np.zeros(scene.n_vertices, dtype=bool)
+    pinned[[0, 5, 17]] = True
+    x, v = random_state(scene, 11, frames=3)
+    for fs in FEATURE_SETS.values():
+        bound = fs.bind(scene, pinned)
+        for f in range(3):
+            t = 0.0137 * f
+            got = bound(x[f], v[f], t)
+            assert np.array_equal(got, fs.compute(x[f], v[f], scene, pinned, t=t)), fs.name
+        if fs.wind:
+            with pytest.raises(FeatureError, match="wind"):
+                bound(x[0], v[0])
+    with pytest.raises(FeatureError, match="needs"):
+        FEATURE_SETS[DEFAULT_SET].bind(scene)(x[0][:-1], v[0][:-1], 0.0)
+
+
 def test_sentinel_marks_only_boxes_without_a_vertex():
     scene = Scene(rows=5, cols=5)
     fs = FEATURE_SETS["study-sentinel"]

@@ -1,0 +1,168 @@
+"""Rollout step cost: each model's part of the loop against the compiled solver, one core.
+
+For each cloth size, the same cloth hanging from its top edge is stepped by: the compiled solver (`simulate`,
+the baseline: one compiled loop over all steps); the physics as the model through the rollout
+engine (`rollout.engine.rollout`, what every learned model pays for the Python loop); and the
+model part of a learned step (features + prediction + integration, the engine's `cost`) for
+the ridge model, the 3x128 MLP through torch and through a numpy forward pass of the same
+weights (the inference-path choice), and the learned spring law. Costs are microseconds per
+solver step, measured on the ground-truth states so no model can blow up mid-benchmark;
+`speedup` is solver cost / model cost (above 1 beats the physics).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from types import SimpleNamespace
+
+import numpy as np
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def _mlp_numpy(est):
+    """The MLP's forward pass in numpy (float32, BLAS), the alternative inference path."""
+    import torch
+
+    lin = [m for m in est.net_ if isinstance(m, torch.nn.Linear)]
+    Ws = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in lin]
+    sc = est.scaler_
+
+    def predict(X):
+        h = sc.tx(X, np.float32)
+        for i, (W, b) in enumerate(Ws):
+            h = h @ W
+            h += b
+            if i < len(Ws) - 1:
+                np.maximum(h, 0, out=h)
+        return sc.inv_y(h)
+
+    return predict
+
+
+def _models(scene, fs_name: str, seed: int):
+    """Rollout models whose cost does not depend on their weights (fitted on a short run)."""
+    import torch
+
+    from factory.solver import simulate
+    from learn.features import get_feature_set
+    from learn.linear import RidgeRegressor
+    from learn.mlp import MLPRegressor
+    from learn.spring import SpringLaw
+    from rollout.models import LearnedModel, PhysicsModel
+
+    torch.set_num_threads(1)
+    fs = get_feature_set(fs_name)
+    short = scene.replace(n_steps=200, save_every=20)
+    tr = simulate(short)
+    X = fs.compute(tr.x, tr.v, short, tr.pinned).reshape(-1, fs.n_features)
+    Y = tr.a_pre.reshape(-1, 3)
+    ridge = RidgeRegressor().fit(X, Y)
+    mlp = MLPRegressor(hidden=128, depth=3, epochs=1, batch_size=256, seed=seed).fit(X, Y)
+
+    def learned(predict, name):
+        return LearnedModel(SimpleNamespace(predict=predict, target="a_pre", feature_set=fs,
+                                            meta={"kind": name}), name=name)
+
+    spring = SpringLaw().fit_scenes([SimpleNamespace(scene=scene, x=tr.x, v=tr.v,
+                                                     a_pre=tr.a_pre, pinned=tr.pinned,
+                                                     index=0)])
+    return {"physics": PhysicsModel(), "linear": learned(ridge.predict, "linear"),
+            "mlp (torch)": learned(mlp.predict, "mlp"),
+            "mlp (numpy)": learned(_mlp_numpy(mlp), "mlp-numpy"), "spring law": spring}
+
+
+def _model_step_us(model, scene, states, repeats: int) -> float:
+    """CPU microseconds per step of the model's part: predict, then integrate (engine order)."""
+    from factory.solver import Physics
+
+    phys = Physics(scene)
+    predict = model.bind(scene, phys.pinned)
+    x, v, t = states[0]
+    phys.step(x, v, predict(x, v, t), t)  # compile / load caches
+    best = np.inf
+    for _ in range(repeats):
+        c0 = time.process_time()
+        for x, v, t in states:
+            phys.step(x, v, predict(x, v, t), t)
+        best = min(best, time.process_time() - c0)
+    return 1e6 * best / len(states)
+
+
+def bench_size(n: int, steps: int, repeats: int, fs_name: str, seed: int) -> dict:
+    from factory.scene import Scene
+    from factory.shards import SceneData
+    from factory.solver import Physics, simulate
+    from rollout.engine import rollout
+    from rollout.models import PhysicsModel
+
+    scene = Scene(rows=n, cols=n, n_steps=steps, save_every=steps, pin="top_edge",
+                  perturbation=0.05, seed=1)
+    simulate(scene)
+    solver = min(_timed(lambda: simulate(scene)) for _ in range(repeats)) / steps * 1e6
+    # the ground-truth states the model steps are timed on
+    phys = Physics(scene)
+    x, v = phys.initial_state()
+    states = []
+    for i in range(steps):
+        t = i * scene.dt
+        states.append((x, v, t))
+        x, v = phys.step(x, v, phys.accel_pre(x, v, t), t)
+    tr = simulate(scene.replace(save_every=steps // 10))
+    sd = SceneData(index=0, scene=scene, x=tr.x, v=tr.v, a_pre=tr.a_pre, rest=tr.rest,
+                   pinned=tr.pinned)
+    eng = min(rollout(PhysicsModel(), sd, n_steps=steps, every=0, keep_frames=False
+                      ).cpu_seconds for _ in range(repeats)) / steps * 1e6
+    row = {"size": f"{n}x{n}", "vertices": n * n, "solver_us": solver,
+           "engine_physics_us": eng, "models_us": {}}
+    for name, model in _models(scene, fs_name, seed).items():
+        row["models_us"][name] = _model_step_us(model, scene, states, repeats)
+    return row
+
+
+def _timed(f) -> float:
+    c0 = time.process_time()
+    f()
+    return time.process_time() - c0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="swatch bench rollout", description=__doc__)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10, 24, 48])
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--set", dest="set_name", default="stencil-k5b1-wind",
+                    help="feature set of the per-vertex models")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", help="also write the results here")
+    a = ap.parse_args(argv)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):  # numpy was imported before OPENBLAS_NUM_THREADS could apply
+        rows = [bench_size(n, a.steps, a.repeats, a.set_name, a.seed) for n in a.sizes]
+    names = list(rows[0]["models_us"])
+    print(f"us per solver step (CPU, one thread); (x) = compiled solver cost / this cost; "
+          f"per-vertex models on {a.set_name}")
+    print(f"{'cloth':>6} {'solver':>8} {'engine+physics':>16} "
+          + " ".join(f"{m:>18}" for m in names))
+    for r in rows:
+        s = r["solver_us"]
+        cells = [f"{us:9.1f} ({s / us:5.3f})" for us in r["models_us"].values()]
+        e = r["engine_physics_us"]
+        print(f"{r['size']:>6} {s:8.1f} {e:8.1f} ({s / e:5.3f}) "
+              + " ".join(f"{c:>18}" for c in cells))
+    for r in rows:
+        t, nmp = r["models_us"]["mlp (torch)"], r["models_us"]["mlp (numpy)"]
+        print(f"{r['size']}: MLP inference torch / numpy = {t / nmp:.2f}")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(rows, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
