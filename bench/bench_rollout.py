@@ -1,13 +1,13 @@
 """Rollout step cost: each model's part of the loop against the compiled solver, one core.
 
-For each cloth size, the same cloth hanging from its top edge is stepped by: the compiled solver (`simulate`,
-the baseline: one compiled loop over all steps); the physics as the model through the rollout
-engine (`rollout.engine.rollout`, what every learned model pays for the Python loop); and the
-model part of a learned step (features + prediction + integration, the engine's `cost`) for
-the ridge model, the 3x128 MLP through torch and through a numpy forward pass of the same
-weights (the inference-path choice), and the learned spring law. Costs are microseconds per
-solver step, measured on the ground-truth states so no model can blow up mid-benchmark;
-`speedup` is solver cost / model cost (above 1 beats the physics).
+For each cloth size, a cloth hanging from its top edge is stepped by: the compiled solver
+(`simulate`, the baseline: one compiled loop over all steps); the physics as the model through
+the rollout engine (`rollout.engine.rollout`, what every learned model pays for the Python
+loop); and the model part of a learned step (features + prediction + integration, the
+engine's `cost`) for the ridge model, the 3x128 MLP through torch and through a numpy forward
+pass of the same weights (the inference-path choice), and the learned spring law. Costs are
+CPU microseconds per solver step, measured on the ground-truth states so no model can blow up
+mid-benchmark; `speedup` is solver cost / model cost (above 1 beats the physics).
 """
 
 from __future__ import annotations
@@ -68,12 +68,15 @@ def _models(scene, fs_name: str, seed: int):
         return LearnedModel(SimpleNamespace(predict=predict, target="a_pre", feature_set=fs,
                                             meta={"kind": name}), name=name)
 
+    mlp_np = _mlp_numpy(mlp)
+    ref = mlp.predict(X[:500])
+    agree = float(np.abs(mlp_np(X[:500]) - ref).max() / np.abs(ref).max())
     spring = SpringLaw().fit_scenes([SimpleNamespace(scene=scene, x=tr.x, v=tr.v,
                                                      a_pre=tr.a_pre, pinned=tr.pinned,
                                                      index=0)])
     return {"physics": PhysicsModel(), "linear": learned(ridge.predict, "linear"),
             "mlp (torch)": learned(mlp.predict, "mlp"),
-            "mlp (numpy)": learned(_mlp_numpy(mlp), "mlp-numpy"), "spring law": spring}
+            "mlp (numpy)": learned(mlp_np, "mlp-numpy"), "spring law": spring}, agree
 
 
 def _model_step_us(model, scene, states, repeats: int) -> float:
@@ -119,7 +122,8 @@ def bench_size(n: int, steps: int, repeats: int, fs_name: str, seed: int) -> dic
                       ).cpu_seconds for _ in range(repeats)) / steps * 1e6
     row = {"size": f"{n}x{n}", "vertices": n * n, "solver_us": solver,
            "engine_physics_us": eng, "models_us": {}}
-    for name, model in _models(scene, fs_name, seed).items():
+    models, row["mlp_paths_rel_diff"] = _models(scene, fs_name, seed)
+    for name, model in models.items():
         row["models_us"][name] = _model_step_us(model, scene, states, repeats)
     return row
 
@@ -157,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
               + " ".join(f"{c:>18}" for c in cells))
     for r in rows:
         t, nmp = r["models_us"]["mlp (torch)"], r["models_us"]["mlp (numpy)"]
-        print(f"{r['size']}: MLP inference torch / numpy = {t / nmp:.2f}")
+        print(f"{r['size']}: MLP inference torch / numpy = {t / nmp:.2f} (predictions agree "
+              f"to {r['mlp_paths_rel_diff']:.1e} relative)")
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -236,7 +236,7 @@ class Row:
     horizon: int | None = None     # None: --steps
     long: int | None = None        # None: --long
     needs: tuple[tuple[str, str], ...] = (("a_pre", "study-k3b3"),)   # (target, set)
-    base_mlp: bool = False
+    after: str | None = None       # a row whose model this one builds on (built first)
 
 
 def make_rows(args, out: Path, ds) -> list[Row]:
@@ -257,17 +257,22 @@ def make_rows(args, out: Path, ds) -> list[Row]:
                              {"n_neighbors": k, "algorithm": args.knn_algorithm},
                              max_rows=args.knn_rows)
 
-    def dagger():
-        src = base()
-        dst = out / "model-mlp-dagger"
-        if not (dst / "model.json").is_file() or "dagger" not in json.loads(
-                (dst / "model.json").read_text()):
-            shutil.rmtree(dst, ignore_errors=True)
-            shutil.rmtree(out / "model-mlp-dagger.dagger", ignore_errors=True)  # stale rounds
-            shutil.copytree(src, dst)
-            run_dagger(dst, fv(), ds["train"], args.dagger_rounds, None, steps=500,
-                       drift=1e-3, collect_every=10, max_states=20, log=lambda *a: None)
-        return dst
+    def k5():
+        return train(out, "mlp-k5", fv(fs="stencil-k5b1"), "mlp", mlp)
+
+    def dagger(src_build=base, fs="study-k3b3", name="mlp-dagger"):
+        def build():
+            src = src_build()
+            dst = out / f"model-{name}"
+            if not (dst / "model.json").is_file() or "dagger" not in json.loads(
+                    (dst / "model.json").read_text()):
+                shutil.rmtree(dst, ignore_errors=True)
+                shutil.rmtree(out / f"model-{name}.dagger", ignore_errors=True)  # stale rounds
+                shutil.copytree(src, dst)
+                run_dagger(dst, fv(fs=fs), ds["train"], args.dagger_rounds, None, steps=500,
+                           drift=1e-3, collect_every=10, max_states=20, log=lambda *a: None)
+            return dst
+        return build
 
     def spring(material):
         def build():
@@ -279,7 +284,7 @@ def make_rows(args, out: Path, ds) -> list[Row]:
 
     kh = args.knn_steps or args.steps
     return [
-        Row(BASE_ROW, base, base_mlp=True),
+        Row(BASE_ROW, base),
         Row("MLP, sentinel edges, a_pre",
             lambda: train(out, "mlp-sentinel", fv(fs="study-sentinel"), "mlp", mlp),
             needs=(("a_pre", "study-sentinel"),)),
@@ -293,14 +298,15 @@ def make_rows(args, out: Path, ds) -> list[Row]:
                           {"n_estimators": args.trees, "variant": "extra",
                            "min_samples_leaf": 5}, max_rows=args.forest_rows),
             long=args.forest_long),
-        Row("MLP + 2 boundary layers", base, layers=2, base_mlp=True),
+        Row("MLP + 2 boundary layers", base, layers=2, after=BASE_ROW),
         Row("MLP + noise (0.02 h, physics labels)",
             lambda: train(out, "mlp-noise", fv(), "mlp", mlp, noise=0.02,
                           dataset=ds["train"].path)),
-        Row(f"MLP + DAgger ({args.dagger_rounds} rounds)", dagger, base_mlp=True),
-        Row("MLP, stencil-k5b1 (+material, own v)",
-            lambda: train(out, "mlp-k5", fv(fs="stencil-k5b1"), "mlp", mlp),
-            needs=(("a_pre", "stencil-k5b1"),)),
+        Row(f"MLP + DAgger ({args.dagger_rounds} rounds)", dagger(), after=BASE_ROW),
+        Row("MLP, stencil-k5b1 (+material, own v)", k5, needs=(("a_pre", "stencil-k5b1"),)),
+        Row(f"MLP, stencil-k5b1 + DAgger ({args.dagger_rounds} rounds)",
+            dagger(k5, "stencil-k5b1", "mlp-k5-dagger"), needs=(("a_pre", "stencil-k5b1"),),
+            after="MLP, stencil-k5b1 (+material, own v)"),
         Row("spring law per offset (conservative, material-scaled)", spring(True), needs=()),
         Row("spring law per offset (conservative, material-blind)", spring(False), needs=()),
         Row("physics (reference)", lambda: "physics", needs=()),
@@ -404,8 +410,9 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         for target, fs in row.needs:
             features(out, ds["train"], fs, target)
-    if any(r.base_mlp for r in rows):
-        next(r for r in make_rows(args, out, ds) if r.name == BASE_ROW).build()
+    every = {r.name: r for r in make_rows(args, out, ds)}
+    for name in dict.fromkeys(r.after for r in rows if r.after):  # models other rows extend
+        every[name].build()
     t_shared = time.time() - t0
     print(f"shared inputs ready in {t_shared:.0f} s; {len(rows)} rows, {args.jobs} job(s)",
           flush=True)

@@ -1,8 +1,12 @@
 """The `swatch` command: its help lists real stages, and bad input gets one clear line."""
 
+import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
+import numpy as np
 from mpirun import run_swatch
 
 from factory.scene import Scene
@@ -42,3 +46,20 @@ def test_missing_dataset_and_bad_option_values_are_one_line(tmp_path):
     assert proc.returncode != 0 and "dataset.json" in proc.stderr
     assert "Traceback" not in proc.stderr
     shutil.rmtree(tmp_path / "r", ignore_errors=True)
+
+
+def test_rollout_benchmark_reports_every_model_and_its_paths_agree(tmp_path):
+    """`swatch bench rollout` (tiny sizes): a finite cost for every model, and the numpy MLP
+    forward pass it compares against torch computes the same function."""
+    out = tmp_path / "bench.json"
+    proc = subprocess.run([sys.executable, "-m", "swatch", "bench", "rollout", "--sizes", "6",
+                           "--steps", "20", "--repeats", "1", "--json", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (row,) = json.loads(out.read_text())
+    assert set(row["models_us"]) == {"physics", "linear", "mlp (torch)", "mlp (numpy)",
+                                     "spring law"}
+    costs = [row["solver_us"], row["engine_physics_us"], *row["models_us"].values()]
+    assert all(np.isfinite(c) and c > 0 for c in costs)
+    assert row["mlp_paths_rel_diff"] < 1e-5
+    assert "MLP inference torch / numpy" in proc.stdout
