@@ -136,9 +136,12 @@ def _write_scene(scenes: h5py.Group, traj, gt_max: float) -> None:
 
 
 def ground_truth_max_stretch(traj) -> float:
-    """Largest spring stretch over all saved frames (float64 states, before the cast)."""
+    """Largest spring stretch of the scene's ground truth: over every solver step as the
+    solver recorded it, or over the saved frames (float64, before the cast) if it did not."""
     ph = Physics(traj.scene)
-    return max(ph.max_stretch(x) for x in traj.x)
+    frames = max(ph.max_stretch(x) for x in traj.x)
+    every = float(getattr(traj, "max_stretch", float("nan")))
+    return max(frames, every) if np.isfinite(every) else frames
 
 
 @dataclass

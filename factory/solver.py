@@ -149,26 +149,38 @@ def _scatter(F, S, dr, dc):
 
 @nb.njit(**_FAST)
 def _scan_lengths(Lb, rows, n, lbound):
-    """Number of lengths above lbound, and their sum (NaN/inf if any length is)."""
+    """Number of lengths above lbound, their sum (NaN/inf if any length is) and the largest.
+
+    The largest is taken over the lengths' bit patterns as int64, which order like the values
+    for lengths >= 0: a float max without `nnan` does not vectorise (5.5x slower scan, 18%
+    off the whole step), an integer max does (measured, 1.15 vs 0.90 us at 64x64).
+    """
     over = 0.0
     lsum = 0.0
+    bits = 0
+    Li = Lb.view(np.int64)
     for r in range(rows):
         for c in range(n):
             l = Lb[r, c]
             over += 1.0 if l > lbound else 0.0
             lsum += l
-    return over, lsum
+            q = Li[r, c]
+            bits = q if q > bits else bits
+    out = np.empty(1, dtype=np.int64)
+    out[0] = bits
+    return over, lsum, out.view(np.float64)[0]
 
 
 @nb.njit(**_JIT)
 def _stencil_forces(X, V, F, S, Lb, dr, dc, L, k, kd, max_stretch):
-    """Add one stencil's spring forces to F; return its stability status (OK/NONFINITE/...)."""
+    """Add one stencil's spring forces to F; return its stability status (OK/NONFINITE/...)
+    and its largest stretch |d| / L."""
     _stencil_springs(X, V, S, Lb, dr, dc, L, k, kd)
     _scatter(F, S, dr, dc)
-    over, lsum = _scan_lengths(Lb, X.shape[1] - dr, X.shape[2] - abs(dc), max_stretch * L)
+    over, lsum, lmax = _scan_lengths(Lb, X.shape[1] - dr, X.shape[2] - abs(dc), max_stretch * L)
     if not lsum == lsum or lsum == math.inf:
-        return NONFINITE
-    return OVERSTRETCHED if over > 0.0 else OK
+        return NONFINITE, lmax / L
+    return (OVERSTRETCHED if over > 0.0 else OK), lmax / L
 
 
 @nb.njit(**_JIT)
@@ -225,7 +237,9 @@ def _add_wind_gravity(A, V, inv_m, drag, wx, wy, wz, gx, gy, gz):
 
 @nb.njit(**_JIT)
 def _accel_pre(X, V, P, t, A, S, Lb):
-    """a_pre = (springs + wind) / m + g into A; return the stability status.
+    """a_pre = (springs + wind) / m + g into A; return the stability status and the largest
+    spring stretch of the state (so the ground truth's own largest stretch, the base of the
+    rollouts' stability bound, is known at every step, not only at saved frames).
 
     S `(3, rows, cols)` and Lb `(rows, cols)` are scratch buffers. Status: OK, NONFINITE (a
     NaN/inf length) or OVERSTRETCHED (a spring longer than max_stretch times its rest length).
@@ -235,6 +249,7 @@ def _accel_pre(X, V, P, t, A, S, Lb):
     kd = P[KD]
     ms = P[MAX_STRETCH]
     status = OK
+    smax = 0.0
     sq2 = math.sqrt(2.0)
     for q in range(6):
         if q < 2:
@@ -245,7 +260,8 @@ def _accel_pre(X, V, P, t, A, S, Lb):
             k, L = P[K_BEND], 2.0 * h
         dr = 0 if (q == 0 or q == 4) else (2 if q == 5 else 1)
         dc = 1 if (q == 0 or q == 2) else (-1 if q == 3 else (2 if q == 4 else 0))
-        st = _stencil_forces(X, V, A, S, Lb, dr, dc, L, k, kd, ms)
+        st, sq = _stencil_forces(X, V, A, S, Lb, dr, dc, L, k, kd, ms)
+        smax = max(smax, sq)
         if st == NONFINITE:
             status = NONFINITE
         elif st == OVERSTRETCHED and status == OK:
@@ -254,7 +270,7 @@ def _accel_pre(X, V, P, t, A, S, Lb):
     wx, wy, wz = _wind_velocity(P, t)
     drag = P[WDRAG] if P[WIND] > 0.0 else 0.0
     _add_wind_gravity(A, V, inv_m, drag, wx, wy, wz, P[GX], P[GY], P[GZ])
-    return status
+    return status, smax
 
 
 @nb.njit(**_JIT)
@@ -391,22 +407,25 @@ def _all_finite(X, V):
 
 @nb.njit(**_JIT)
 def _run(P, X, V, X0, pr, pc, free, n_steps, save_every, OX, OV, OA):
-    """Whole-scene loop. Returns (status, step, stretch) with status OK/NONFINITE/OVERSTRETCHED."""
+    """Whole-scene loop. Returns (status, step, stretch, largest stretch over every step) with
+    status OK/NONFINITE/OVERSTRETCHED."""
     A = np.zeros_like(X)
     Xb = np.zeros_like(X)
     S = np.zeros_like(X)
     Lb = np.zeros(X.shape[1:])
     dt = P[DT]
     f = 0
+    smax = 0.0
     for n in range(n_steps + 1):
         t = n * dt
-        status = _accel_pre(X, V, P, t, A, S, Lb)
+        status, sn = _accel_pre(X, V, P, t, A, S, Lb)
+        smax = max(smax, sn)
         # A non-finite position makes a structural spring length non-finite; a non-finite
         # velocity reaches the positions one step later; the end state is checked in full.
         if status == OK and n == n_steps and not _all_finite(X, V):
             status = NONFINITE
         if status != OK:
-            return status, n, _max_stretch(X, P[H])
+            return status, n, _max_stretch(X, P[H]), smax
         if n % save_every == 0:
             OX[f] = X
             OV[f] = V
@@ -415,7 +434,7 @@ def _run(P, X, V, X0, pr, pc, free, n_steps, save_every, OX, OV, OA):
         if n == n_steps:
             break
         _integrate(P, X, V, A, X0, pr, pc, free, t, Xb)
-    return OK, n_steps, 0.0
+    return OK, n_steps, 0.0, smax
 
 
 # ---------------------------------------------------------------------------- public API
@@ -434,7 +453,9 @@ def from_soa(a: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Trajectory:
-    """Saved states of one scene: `x`, `v`, `a_pre` of shape `(frames, V, 3)`, float64."""
+    """Saved states of one scene: `x`, `v`, `a_pre` of shape `(frames, V, 3)`, float64, and
+    `max_stretch`, the largest spring stretch |d| / L over every solver step (not only the
+    saved frames)."""
 
     scene: Scene
     x: np.ndarray
@@ -442,6 +463,7 @@ class Trajectory:
     a_pre: np.ndarray
     rest: np.ndarray
     pinned: np.ndarray
+    max_stretch: float = float("nan")
 
     @property
     def times(self) -> np.ndarray:
@@ -516,8 +538,8 @@ def simulate(scene: Scene, x0: np.ndarray | None = None, v0: np.ndarray | None =
     OX = np.empty((nf, 3, R, C))
     OV = np.empty((nf, 3, R, C))
     OA = np.empty((nf, 3, R, C))
-    status, step, smax = _run(ph.P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d, scene.n_steps,
-                              scene.save_every, OX, OV, OA)
+    status, step, smax, s_all = _run(ph.P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d,
+                                     scene.n_steps, scene.save_every, OX, OV, OA)
     if status == NONFINITE:
         raise SolverError(scene.index, int(step), "non-finite position or velocity")
     if status == OVERSTRETCHED:
@@ -525,7 +547,7 @@ def simulate(scene: Scene, x0: np.ndarray | None = None, v0: np.ndarray | None =
                           f"a spring stretched to {smax:.3g}x its rest length "
                           f"(bound max_stretch={scene.max_stretch})")
     return Trajectory(scene, from_soa(OX), from_soa(OV), from_soa(OA),
-                      cloth.rest_positions(scene), ph.pinned)
+                      cloth.rest_positions(scene), ph.pinned, float(s_all))
 
 
 def steps_per_call_kernel(scene: Scene, n_steps: int) -> float:
@@ -538,8 +560,8 @@ def steps_per_call_kernel(scene: Scene, n_steps: int) -> float:
     X, V = to_soa(x0, R, C), to_soa(v0, R, C)
     O = np.empty((1, 3, R, C))
     t0 = time.perf_counter()
-    status, step, _ = _run(ph.P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d, n_steps, n_steps + 1,
-                           O, O, O)
+    status, step, _, _ = _run(ph.P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d, n_steps,
+                              n_steps + 1, O, O, O)
     elapsed = time.perf_counter() - t0
     if status != OK:
         raise SolverError(scene.index, int(step), "unstable during benchmark")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 import time
 import tomllib
@@ -71,6 +72,9 @@ def load_job(path: str | Path) -> Job:
     unknown = set(d) - set(STAGES)
     if unknown:
         raise JobError(f"{path}: unknown section(s) {sorted(unknown)}; expected {STAGES}")
+    if "report" in d and importlib.util.find_spec("rollout.report") is None:
+        raise JobError(f"{path}: [report]: this version of swatch has no report stage "
+                       "(rollout/report.py); remove the section")
     gen = dict(d.get("generate", {}))
     if "config" not in gen:
         raise JobError(f"{path}: generate.config (the dataset config TOML) is required")

@@ -54,6 +54,10 @@ def test_job_config_errors_name_the_key(tmp_path):
     """))
     with pytest.raises(JobError, match=r"train\[0\].name"):
         load_job(bad)
+    # a stage this version does not have is refused up front, not after hours of work
+    bad.write_text('[generate]\nconfig = "jobs/tiny.toml"\n[report]\nformat = "md"\n')
+    with pytest.raises(JobError, match="no report stage"):
+        load_job(bad)
 
 
 def test_train_with_dagger_records_rounds(tmp_path):

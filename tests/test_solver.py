@@ -122,6 +122,25 @@ def test_sphere_and_ground_keep_vertices_outside():
     assert np.isclose(tr.x[-1, :, 2], scene.ground_height, atol=1e-4).any()
 
 
+def test_recorded_max_stretch_covers_every_step_not_only_saved_frames():
+    """The compiled loop records the largest stretch of every state it visits; it equals the
+    maximum found by stepping the same scene one step at a time, and saved frames alone (every
+    100th step here) would report less: the ground truth's bound for rollouts would be too low."""
+    scene = Scene(rows=7, cols=9, n_steps=600, save_every=100, perturbation=0.2, seed=3,
+                  k_struct=300.0, k_shear=100.0, k_bend=20.0, damping=0.1)
+    tr = simulate(scene)
+    ph = Physics(scene)
+    x, v = ph.initial_state()
+    every = ph.max_stretch(x)
+    for n in range(scene.n_steps):
+        t = n * scene.dt
+        x, v = ph.step(x, v, ph.accel_pre(x, v, t), t)
+        every = max(every, ph.max_stretch(x))
+    frames = max(ph.max_stretch(xf) for xf in tr.x)
+    assert tr.max_stretch == pytest.approx(every, rel=1e-12)
+    assert frames < tr.max_stretch - 1e-3
+
+
 def test_strain_limit_bounds_stretch():
     soft = Scene(rows=10, cols=10, pin="two_corners", k_struct=150.0, k_shear=40.0,
                  k_bend=5.0, damping=2.0, n_steps=1500, save_every=1500, max_stretch=10.0)
@@ -174,7 +193,7 @@ def test_dt_limit_is_a_real_limit():
     P[solver.DT] = 1.6 * lim / 0.9  # beyond 2 / omega_max: the explicit step must diverge
     X, V = solver.to_soa(x0, 12, 12), solver.to_soa(v0, 12, 12)
     O = np.empty((1, 3, 12, 12))
-    status, _, _ = solver._run(P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d, 3000, 3001, O, O, O)
+    status, _, _, _ = solver._run(P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d, 3000, 3001, O, O, O)
     assert status != solver.OK or not np.all(np.abs(X) < 1e3)
 
 
