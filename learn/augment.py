@@ -56,6 +56,7 @@ def _train_frames(dataset, feats, comm, frame_stride: int):
         from factory.shards import Dataset
 
         dataset = Dataset(dataset)
+    feats.require_source(dataset)
     states = _train_states(feats, comm)
     missing = sorted(set(states) - set(int(i) for i in dataset.scene_indices))
     if missing:

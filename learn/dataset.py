@@ -93,23 +93,43 @@ def _existing(path: Path, options: str) -> dict | None:
             "counts": {s: int((sp == SPLIT_CODE[s]).sum()) for s in SPLITS}}
 
 
-def process_shard(ds, info, position: int, out: Path, opts: dict, force: bool) -> dict:
-    """Compute (or reuse) the feature shard of one dataset shard; return its index entry."""
+def process_shard(ds, info, position: int, out: Path, opts: dict, force: bool,
+                  recorded: dict[str, str] | None = None) -> dict:
+    """Compute (or reuse) the feature shard of one dataset shard; return its index entry.
+
+    A feature shard is reused only if it was written with the same options from the same
+    source shard (its sha256 in dataset.json) and, when a previous features.json lists it
+    (`recorded`: name -> sha256), its bytes still match that record. A source shard is read
+    only after its size and sha256 match dataset.json: features are never computed from a
+    damaged shard (they would survive its repair).
+    """
+    from factory.shards import verify_shard
+
     fs = FeatureSet.from_dict(opts["feature_set"])
     name = feature_shard_name(info.name, position)
     options = json.dumps({**opts, "source_shard": info.name, "source_sha256": info.sha256},
                          sort_keys=True)
     if not force:
         entry = _existing(out / name, options)
-        if entry is not None:
+        if entry is not None and (recorded is None or name not in recorded
+                                  or recorded[name] == entry["sha256"]):
             entry["reused"] = True
             return entry
+    problem = verify_shard(ds.path, info, ds.config)
+    if problem:
+        raise PassError(f"{ds.path}/{problem}: no features are computed from a damaged shard;"
+                        f" `swatch generate CONFIG --out {ds.path}` redoes it (`swatch verify "
+                        f"{ds.path}` lists every damaged shard)")
     fr = opts["split_fractions"]
     parts = []
-    for sd in ds.iter_shard(info.name):
-        code = SPLIT_CODE[split_of(sd.index, fr, opts["split_seed"])]
-        parts.append(scene_rows(sd, fs, opts["target"], opts["every"], opts["max_per_scene"],
-                                opts["include_pinned"], code, opts["split_seed"]))
+    try:
+        for sd in ds.iter_shard(info.name):
+            code = SPLIT_CODE[split_of(sd.index, fr, opts["split_seed"])]
+            parts.append(scene_rows(sd, fs, opts["target"], opts["every"],
+                                    opts["max_per_scene"], opts["include_pinned"], code,
+                                    opts["split_seed"]))
+    except OSError as exc:  # h5py's messages do not name the file
+        raise PassError(f"{Path(ds.path) / info.name}: unreadable: {exc}") from exc
     if parts:
         cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     else:
@@ -171,7 +191,13 @@ def execute(ds, fs: FeatureSet, opts: dict, out: str | Path, comm, force: bool =
             stale.unlink()
     comm.Barrier()
     shards = list(ds.shards)
-    mine = [process_shard(ds, shards[i], i, out, opts, force)
+    recorded = None
+    try:  # what the previous pass recorded: a reused feature shard must still match it
+        old = json.loads((out / "features.json").read_text())
+        recorded = {e["name"]: e["sha256"] for e in old.get("shards", [])}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass
+    mine = [process_shard(ds, shards[i], i, out, opts, force, recorded)
             for i in dynamic_items(comm, len(shards))]
     gathered = comm.gather(mine, root=0)
     stats = None

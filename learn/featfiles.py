@@ -332,8 +332,21 @@ class FeatureData:
         """The scene ids of one split, as the feature pass recorded them."""
         return sorted(int(i) for i in self.meta.get("splits", {}).get(split, []))
 
+    def require_source(self, dataset) -> None:
+        """`dataset` must be the one these features were computed from (same dataset.json
+        bytes), not merely one with the same scene indices: the physics relabels its states."""
+        src = (self.meta.get("source") or {}).get("dataset_json_sha256")
+        if src is not None:
+            have = sha256_file(Path(dataset.path) / "dataset.json")
+            if have != src:
+                where = (self.meta.get("source") or {}).get("path")
+                raise ValueError(f"dataset {dataset.path} is not the one the features in "
+                                 f"{self.path} were computed from ({where}: its dataset.json "
+                                 f"differs): pass that dataset")
+
     def require_scenes(self, dataset, split: str = "train") -> list[int]:
-        """The split's scenes, checked to be in `dataset` (the source of the features)."""
+        """The split's scenes, checked to be in `dataset`, the features' source."""
+        self.require_source(dataset)
         scenes = self.split_scenes(split)
         if not scenes:
             raise ValueError(f"{self.path}: no {split}-split scenes recorded")
@@ -350,6 +363,17 @@ class FeatureData:
 
     def count(self, split: str = "train") -> int:
         return int(self.meta["counts"][split])
+
+    def require_intact(self, comm=None) -> None:
+        """Raise unless every shard still matches features.json (rank 0 hashes, all raise)."""
+        rank = 0 if comm is None else comm.Get_rank()
+        problems = self.verify() if rank == 0 else None
+        if comm is not None:
+            problems = comm.bcast(problems, root=0)
+        if problems:
+            raise FeatureFileError("; ".join(problems[:4]) + (f" (+{len(problems) - 4} more)"
+                                   if len(problems) > 4 else "")
+                                   + ": rerun `swatch features` to rebuild them")
 
     def verify(self) -> list[str]:
         """Problems found: shards whose sha256 no longer matches features.json."""

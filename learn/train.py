@@ -82,6 +82,7 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
         raise ValueError("pushforward training is for --model mlp and needs --dataset (the "
                          "physics relabels the states the model reaches)")
     feats = FeatureData(feats_path)
+    feats.require_intact(comm)  # a changed feature shard must not train silently
     est = make_estimator(kind, params)
     t0 = time.perf_counter()
     X, Y = feats.load("train", comm=comm, max_rows=max_rows)

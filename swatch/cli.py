@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
-import os
 import sys
+
+from swatch.errors import EXPECTED_ERRORS, one_line
 
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -61,13 +62,13 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(cmds[name][0])
     try:
         return int(module.main(rest) or 0)
-    except (ValueError, OSError, KeyError, RuntimeError) as exc:
+    except EXPECTED_ERRORS as exc:
         # Bad input (a wrong option value, a missing or damaged file, a model from elsewhere)
         # gets one clear line, not a traceback; SWATCH_DEBUG=1 shows the traceback. (Under
         # mpiexec with several ranks, `abort_on_error` has already printed it and aborted.)
-        if os.environ.get("SWATCH_DEBUG"):
+        msg = one_line(exc)
+        if msg is None:
             raise
-        msg = str(exc) if not isinstance(exc, KeyError) else str(exc.args[0])
         print(f"swatch {name}: error: {msg}", file=sys.stderr)
         return 1
 

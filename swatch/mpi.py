@@ -18,6 +18,8 @@ from collections.abc import Iterator
 
 from mpi4py import MPI
 
+from swatch.errors import one_line
+
 #: seconds between printing a rank's error and aborting the job
 ABORT_GRACE = 1.0
 
@@ -41,8 +43,13 @@ def abort_on_error(comm: MPI.Comm) -> Iterator[None]:
     except BaseException as exc:  # noqa: BLE001 - any failure must end all ranks
         if comm.Get_size() == 1:
             raise
-        msg = "".join(traceback.format_exception(exc))
-        sys.stderr.write(f"[rank {comm.Get_rank()}/{comm.Get_size()}] error:\n{msg}")
+        tag = f"[rank {comm.Get_rank()}/{comm.Get_size()}]"
+        line = one_line(exc)
+        if line is not None:  # bad input: one line naming it, as with one rank
+            sys.stderr.write(f"{tag} error: {line}\n")
+        else:
+            msg = "".join(traceback.format_exception(exc))
+            sys.stderr.write(f"{tag} error:\n{msg}")
         sys.stderr.flush()
         # Give the launcher time to forward the message: Abort kills every process at once
         # and, on a loaded machine, hydra was seen dropping output still in the pipe.

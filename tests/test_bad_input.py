@@ -1,0 +1,78 @@
+"""Bad input never computes or trains silently: a damaged dataset shard, a changed feature
+shard, a dataset that is not the features' source; on two ranks the error is one line."""
+
+from __future__ import annotations
+
+import shutil
+
+import h5py
+from mpirun import run_swatch
+
+from factory.scene import Scene
+from factory.shards import write_dummy_dataset
+from learn.dataset import run_pass
+from swatch.mpi import world
+
+SPLIT = {"split_fractions": (0.5, 0.25, 0.25)}
+
+
+def _dataset(path, seed=0):
+    scenes = [Scene(rows=6, cols=7, n_steps=40, save_every=10, index=i, seed=seed,
+                    perturbation=0.1) for i in range(4)]
+    return write_dummy_dataset(path, scenes, scenes_per_shard=2)
+
+
+def test_features_refuse_a_damaged_shard_and_match_a_clean_run_after_repair(tmp_path):
+    ds = _dataset(tmp_path / "data")
+    run_pass(ds.path, tmp_path / "clean", world(), set_name="study-k3b3", **SPLIT)
+    shard = ds.path / ds.shards[1].name
+    good = shard.read_bytes()
+    bad = bytearray(good)
+    bad[len(bad) // 2] ^= 0x5A  # same size: h5py may well read it without complaint
+    shard.write_bytes(bytes(bad))
+    proc = run_swatch(0, "features", str(ds.path), "--out", str(tmp_path / "f"), "--set",
+                      "study-k3b3", "--split-fractions", "0.5,0.25,0.25", check=False,
+                      timeout=120)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert shard.name in proc.stderr and "damaged" in proc.stderr
+    assert not (tmp_path / "f" / "stats.json").exists()
+    shard.write_bytes(good)  # what `swatch generate` does: the deterministic shard again
+    run_pass(ds.path, tmp_path / "f", world(), set_name="study-k3b3", **SPLIT)
+    assert ((tmp_path / "f" / "stats.json").read_bytes()
+            == (tmp_path / "clean" / "stats.json").read_bytes())
+
+
+def test_a_changed_feature_shard_is_refused_by_train_and_rebuilt_by_features(tmp_path):
+    ds = _dataset(tmp_path / "data")
+    feats = tmp_path / "feats"
+    run_pass(ds.path, feats, world(), set_name="study-k3b3", **SPLIT)
+    clean = (feats / "stats.json").read_bytes()
+    with h5py.File(feats / "features-00001.h5", "r+") as f:
+        f["Y"][:5] = 1e6
+    for n in (0, 2):
+        proc = run_swatch(n, "train", str(feats), "--model", "linear", "--out",
+                          str(tmp_path / f"m{n}"), check=False, timeout=120)
+        assert proc.returncode != 0, proc.stdout
+        assert "features-00001.h5" in proc.stderr and "swatch features" in proc.stderr
+        assert "Traceback" not in proc.stderr  # one line, also on two ranks
+        assert not (tmp_path / f"m{n}" / "model.json").exists()
+    stats = run_pass(ds.path, feats, world(), set_name="study-k3b3", **SPLIT)
+    assert stats["_reused"] == 1  # the intact shard is kept, the changed one rebuilt
+    assert (feats / "stats.json").read_bytes() == clean
+    run_swatch(0, "train", str(feats), "--model", "linear", "--out", str(tmp_path / "ok"),
+               timeout=120)
+
+
+def test_a_dataset_that_is_not_the_features_source_is_refused(tmp_path):
+    ds = _dataset(tmp_path / "data")
+    other = _dataset(tmp_path / "other", seed=5)  # the same scene indices, other cloths
+    feats = tmp_path / "feats"
+    run_pass(ds.path, feats, world(), set_name="study-k3b3", **SPLIT)
+    for extra in (["--model", "spring"], ["--model", "linear", "--noise", "0.01"],
+                  ["--model", "linear", "--dagger", "1"]):
+        proc = run_swatch(0, "train", str(feats), *extra, "--dataset", str(other.path),
+                          "--out", str(tmp_path / "m"), check=False, timeout=120)
+        assert proc.returncode != 0, (extra, proc.stdout)
+        assert "is not the one the features" in proc.stderr, (extra, proc.stderr[-2000:])
+        assert "Traceback" not in proc.stderr
+        shutil.rmtree(tmp_path / "m", ignore_errors=True)
