@@ -369,8 +369,10 @@ def load_config(src: str | Path | Mapping) -> DatasetConfig:
                 d = tomllib.load(fh)
         except FileNotFoundError:
             raise ConfigError(f"config file {str(p)!r} not found") from None
-        except tomllib.TOMLDecodeError as e:
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
             raise ConfigError(f"{p}: not valid TOML: {e}") from None
+        except OSError as e:  # a directory, no permission
+            raise ConfigError(f"config file {str(p)!r}: cannot be read: {e.strerror}") from None
         where = str(p)
     try:
         return _from_dict(d)

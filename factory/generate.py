@@ -120,12 +120,27 @@ def _prepare(out: Path, config: DatasetConfig, overwrite: bool) -> str | None:
     """Rank 0: make the directory, refuse a foreign dataset, clear dead temporaries."""
     out.mkdir(parents=True, exist_ok=True)
     meta = out / sh.META_NAME
+    want = sh.config_sha256(config)
     if meta.exists():
         try:
             old = json.loads(meta.read_text())
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
         except ValueError:
-            old = {}
-        if old.get("config_sha256") != sh.config_sha256(config):
+            # An unreadable record is rebuilt from the shards' sidecars if they all come from
+            # this config; sidecars of another config mean someone else's dataset.
+            foreign = []
+            for side in sorted(out.glob("shard-*.json")):
+                try:
+                    rec = json.loads(side.read_text())
+                    ok = isinstance(rec, dict) and rec.get("config_sha256") == want
+                except ValueError:
+                    ok = True  # an unreadable sidecar only means that shard is redone
+                if not ok:
+                    foreign.append(side.name)
+            old = {"config_sha256": want} if not foreign else {
+                "name": f"(unreadable {sh.META_NAME}; {foreign[0]} is from another config)"}
+        if old.get("config_sha256") != want:
             if not overwrite:
                 return (f"{out} already holds dataset {old.get('name')!r} generated from a "
                         f"different config (or seed / scene count); use another --out, or "

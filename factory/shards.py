@@ -302,18 +302,27 @@ class Dataset:
                                f"has not finished: rerun `swatch generate` to resume)") from None
         except ValueError as e:
             raise DatasetError(f"{meta_path}: not valid JSON: {e}") from None
+        if not isinstance(self.meta, dict):
+            raise DatasetError(f"{meta_path}: not a dataset record (a JSON object expected, "
+                               f"got {type(self.meta).__name__})")
         if self.meta.get("format_version") != FORMAT_VERSION:
             raise DatasetError(f"{meta_path}: format_version {self.meta.get('format_version')!r}"
                                f" is not the supported {FORMAT_VERSION}")
-        self.config: DatasetConfig = load_config(self.meta["config"])
-        self.shards: list[ShardInfo] = [ShardInfo(s["name"], s["first"], s["stop"],
-                                                  s["sha256"], tuple(s["scenes"]),
-                                                  s.get("size", 0), tuple(s.get("rejected", ())))
-                                        for s in self.meta["shards"]]
+        try:
+            self.config: DatasetConfig = load_config(self.meta["config"])
+            self.shards: list[ShardInfo] = [
+                ShardInfo(str(s["name"]), int(s["first"]), int(s["stop"]), str(s["sha256"]),
+                          tuple(int(i) for i in s["scenes"]), int(s.get("size", 0)),
+                          tuple(s.get("rejected", ()))) for s in self.meta["shards"]]
+            self.rejected: dict[int, str] = {int(r["index"]): str(r["reason"])
+                                             for r in self.meta.get("rejected", [])}
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            what = f"missing key {e}" if isinstance(e, KeyError) else str(e)
+            raise DatasetError(f"{meta_path}: malformed dataset record ({what}); `swatch "
+                               "generate CONFIG --out DIR` rewrites it from the shards' "
+                               "sidecars") from None
         self.scene_indices: list[int] = sorted(i for s in self.shards for i in s.scenes)
         self._accepted = set(self.scene_indices)
-        self.rejected: dict[int, str] = {int(r["index"]): r["reason"]
-                                         for r in self.meta.get("rejected", [])}
 
     def __len__(self) -> int:
         return len(self.scene_indices)

@@ -278,6 +278,8 @@ def read_meta(path: str | Path) -> dict:
         meta = json.loads(mj.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ModelError(f"{mj}: unreadable JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise ModelError(f"{mj}: not a model record (a JSON object expected)")
     for k in ("format_version", "kind", "params", "weights", "n_features", "n_outputs"):
         if k not in meta:
             raise ModelError(f"{mj}: lacks the entry {k!r}")

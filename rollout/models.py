@@ -96,9 +96,13 @@ def load_rollout_model(spec: str | Path) -> RolloutModel:
     if not mj.is_file():
         raise FileNotFoundError(f"model {spec!r}: no model.json in {path} (or pass 'physics')")
     try:
-        kind = json.loads(mj.read_text()).get("kind")
-    except json.JSONDecodeError as exc:
+        meta = json.loads(mj.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"model {spec!r}: model.json is not valid JSON: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ValueError(f"model {spec!r}: model.json is not a model record (a JSON object "
+                         f"expected, got {type(meta).__name__})")
+    kind = meta.get("kind")
     if kind == "spring":
         from learn.spring import SpringLaw
 

@@ -76,3 +76,42 @@ def test_a_dataset_that_is_not_the_features_source_is_refused(tmp_path):
         assert "is not the one the features" in proc.stderr, (extra, proc.stderr[-2000:])
         assert "Traceback" not in proc.stderr
         shutil.rmtree(tmp_path / "m", ignore_errors=True)
+
+
+def test_malformed_records_are_named_and_an_unreadable_dataset_json_is_rebuilt(tmp_path):
+    import json
+    from pathlib import Path
+
+    tiny = Path(__file__).resolve().parents[1] / "jobs" / "tiny.toml"
+    out = tmp_path / "d"
+    run_swatch(0, "generate", str(tiny), "--out", str(out), "--no-progress", timeout=120)
+    meta = out / "dataset.json"
+    ref = meta.read_bytes()
+    good = json.loads(ref)
+    broken = {"a list": [1, 2], "shards not a list": {**good, "shards": "abc"},
+              "a shard without first": {**good, "shards": [{k: v for k, v in s.items()
+                                                            if k != "first"}
+                                                           for s in good["shards"]]}}
+    for what, doc in broken.items():
+        meta.write_text(json.dumps(doc))
+        proc = run_swatch(0, "verify", str(out), check=False, timeout=60)
+        assert proc.returncode == 2, what
+        assert "dataset.json" in proc.stderr and "Traceback" not in proc.stderr, what
+    # its shards and sidecars are intact, so the same command rebuilds the record, identical
+    meta.write_text("{ not json")
+    proc = run_swatch(0, "generate", str(tiny), "--out", str(out), "--no-progress",
+                      timeout=120)
+    assert "(0 written, 4 already complete)" in proc.stdout
+    assert meta.read_bytes() == ref
+    # a model record that is not an object, a directory given as the config
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "model.json").write_text("[1]")
+    proc = run_swatch(0, "rollout", str(tmp_path / "m"), "--dataset", str(out), "--scene",
+                      "0", "--steps", "5", "--out", str(tmp_path / "r"), check=False,
+                      timeout=60)
+    assert proc.returncode != 0 and "model.json" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    proc = run_swatch(0, "generate", str(tmp_path), "--out", str(tmp_path / "x"), check=False,
+                      timeout=60)
+    assert proc.returncode == 2 and str(tmp_path) in proc.stderr
+    assert "Traceback" not in proc.stderr
