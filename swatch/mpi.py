@@ -72,7 +72,8 @@ def collective_exit(comm: MPI.Comm, code: int) -> int:
     return code
 
 
-def collective_error(comm: MPI.Comm, command: str, exc: BaseException, code: int = 2) -> int:
+def collective_error(comm: MPI.Comm, command: str, exc: BaseException | str, code: int = 2
+                     ) -> int:
     """Report an error every rank hit alike (a bad config, a missing dataset): rank 0 prints
     one line, the others stay quiet, and all return `code` through `collective_exit`."""
     if comm.Get_rank() == 0:

@@ -18,7 +18,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from swatch.mpi import abort_on_error, world
+from swatch.mpi import abort_on_error, collective_error, world
 
 STAGES = ("generate", "features", "train", "rollout", "report")
 
@@ -36,7 +36,7 @@ class TrainSpec:
 
 @dataclass(frozen=True)
 class Job:
-    """A parsed pipeline job. Paths are relative to the job file's directory's parent."""
+    """A parsed pipeline job (`dataset_config` resolved as `_resolve` says)."""
 
     dataset_config: str
     generate_args: tuple[str, ...] = ()
@@ -65,6 +65,20 @@ def _args(section: dict, key: str) -> tuple[str, ...]:
     return tuple(out)
 
 
+def _resolve(rel: str, job_path: Path) -> str:
+    """A path from the job file: as given if it exists from the current directory, else
+    relative to the job file's folder, else to that folder's parent (so the shipped
+    `jobs/main.toml`, which says `jobs/tiny.toml`, works from any directory)."""
+    p = Path(rel)
+    if p.is_absolute() or p.exists():
+        return rel
+    here = job_path.resolve().parent
+    for base in (here, here.parent):
+        if (base / p).exists():
+            return str(base / p)
+    return rel  # the stage names it as missing
+
+
 def load_job(path: str | Path) -> Job:
     """Parse and check a job TOML; unknown sections or keys are refused by name."""
     with open(path, "rb") as f:
@@ -78,9 +92,13 @@ def load_job(path: str | Path) -> Job:
     gen = dict(d.get("generate", {}))
     if "config" not in gen:
         raise JobError(f"{path}: generate.config (the dataset config TOML) is required")
-    cfg = str(gen.pop("config"))
+    cfg = _resolve(str(gen.pop("config")), Path(path))
+    tables = d.get("train", [])
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise JobError(f"{path}: train: write one [[train]] table per model (an array of "
+                       "tables), not [train]")
     trains = []
-    for i, t in enumerate(d.get("train", [])):
+    for i, t in enumerate(tables):
         t = dict(t)
         for req in ("name", "model"):
             if req not in t:
@@ -110,31 +128,62 @@ def _run(module: str, argv: list[str], comm) -> None:
     comm.Barrier()
 
 
-def run_job(job: Job, out: Path, comm, stages: tuple[str, ...] | None = None) -> None:
-    """Run the job's stages (or the given subset) into `out`."""
+def commands(job: Job, out: Path, stages: tuple[str, ...] | None = None
+             ) -> list[tuple[str, str, list[str]]]:
+    """The job as the sequence of stage commands `(stage, module, argv)` it runs."""
     todo = stages or job.stages
     data, feats = out / "data", out / "feats"
-    t0 = time.perf_counter()
+    cmds: list[tuple[str, str, list[str]]] = []
     if "generate" in todo:
-        _run("factory.generate", [job.dataset_config, "--out", str(data),
-                                  *job.generate_args], comm)
+        cmds.append(("generate", "factory.generate",
+                     [job.dataset_config, "--out", str(data), *job.generate_args]))
     if "features" in todo:
-        _run("learn.dataset", [str(data), "--out", str(feats), *job.features_args], comm)
+        cmds.append(("features", "learn.dataset",
+                     [str(data), "--out", str(feats), *job.features_args]))
     if "train" in todo:
         for t in job.train:
             # the source dataset, for the stages that relabel with the physics (noise,
             # pushforward, DAgger) and for the spring law, which reads states directly
             extra = [] if "--dataset" in t.args else ["--dataset", str(data)]
-            _run("swatch.train_cmd", [str(feats), "--model", t.model, "--out",
-                                      str(out / "models" / t.name), *t.args, *extra], comm)
+            cmds.append((f"train[{t.name}]", "swatch.train_cmd",
+                         [str(feats), "--model", t.model, "--out",
+                          str(out / "models" / t.name), *t.args, *extra]))
     if "rollout" in todo:
         for t in job.train:
-            _run("rollout.cli", [str(out / "models" / t.name), "--dataset", str(data),
-                                 "--out", str(out / "rollouts" / t.name), *job.rollout_args],
-                 comm)
+            cmds.append((f"rollout[{t.name}]", "rollout.cli",
+                         [str(out / "models" / t.name), "--dataset", str(data), "--out",
+                          str(out / "rollouts" / t.name), *job.rollout_args]))
     if "report" in todo and job.report_args is not None:
-        _run("rollout.report", ["--runs", str(out), "--out", str(out / "report"),
-                                *job.report_args], comm)
+        cmds.append(("report", "rollout.report",
+                     ["--runs", str(out), "--out", str(out / "report"), *job.report_args]))
+    return cmds
+
+
+def check_commands(cmds: list[tuple[str, str, list[str]]], path: str | Path) -> None:
+    """Parse every stage's options before any stage runs: a typo in the last stage's table
+    must not surface after hours of generation. Raises JobError naming the stage."""
+    for stage, module, argv in cmds:
+        parser = importlib.import_module(module).build_parser()
+
+        def fail(msg: str, stage: str = stage) -> None:
+            raise JobError(f"{path}: [{stage}]: {msg}")
+
+        parser.error = fail  # argparse would print the usage and exit
+        args = parser.parse_args(argv)
+        if module == "swatch.train_cmd" and args.model != "spring":
+            from learn.train import params_from_args
+
+            try:
+                params_from_args(args)
+            except SystemExit as e:
+                fail(str(e).removeprefix("swatch train: "))
+
+
+def run_job(job: Job, out: Path, comm, stages: tuple[str, ...] | None = None) -> None:
+    """Run the job's stages (or the given subset) into `out`."""
+    t0 = time.perf_counter()
+    for _, module, argv in commands(job, out, stages):
+        _run(module, argv, comm)
     if comm.Get_rank() == 0:
         print(f"\npipeline done in {time.perf_counter() - t0:.1f} s: {out}", flush=True)
 
@@ -150,14 +199,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="run only these stages (default: all in the job)")
     a = ap.parse_args(argv)
     comm = world()
+    stages = tuple(a.stages) if a.stages else None
     try:
         job = load_job(a.job)
-    except (JobError, OSError, tomllib.TOMLDecodeError) as e:
-        if comm.Get_rank() == 0:
-            print(f"swatch pipeline: {e}", file=sys.stderr)
-        return 2
+        check_commands(commands(job, Path(a.out), stages), a.job)
+    except (JobError, OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        msg = str(e) if isinstance(e, JobError) else f"{a.job}: {e}"
+        return collective_error(comm, "pipeline", msg)  # the same on every rank
     with abort_on_error(comm):
-        run_job(job, Path(a.out), comm, tuple(a.stages) if a.stages else None)
+        run_job(job, Path(a.out), comm, stages)
     return 0
 
 

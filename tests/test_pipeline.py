@@ -60,6 +60,32 @@ def test_job_config_errors_name_the_key(tmp_path):
         load_job(bad)
 
 
+def test_every_stage_option_is_checked_before_the_first_stage_runs(tmp_path):
+    """A typo in the last stage's table fails at once (nothing generated), from any
+    directory; the shipped job's relative dataset config resolves from elsewhere too."""
+    base = '[generate]\nconfig = "jobs/tiny.toml"\n'
+    cases = {'[[train]]\nname = "a"\nmodel = "linear"\nalphaa = 1\n': "--alphaa",
+             '[[train]]\nname = "a"\nmodel = "svm"\n': "invalid choice",
+             '[[train]]\nname = "a"\nmodel = "linear"\nepochs = 3\n': "mlp option",
+             '[train]\nname = "a"\nmodel = "linear"\n': "[[train]]",
+             '[features]\nsett = "study-k3b3"\n': "--sett",
+             '[[train]]\nname = "a"\nmodel = "linear"\n[rollout]\nstepz = 5\n': "[rollout[a]]"}
+    for i, (body, msg) in enumerate(cases.items()):
+        job = ROOT / "jobs" / f"_test_bad_{i}.toml"  # beside main.toml: same path resolution
+        job.write_text(base + body)
+        try:
+            proc = run_swatch(0, "pipeline", str(job), "--out", str(tmp_path / "o"),
+                              check=False, cwd=tmp_path, timeout=60)
+        finally:
+            job.unlink()
+        assert proc.returncode == 2, (body, proc.stderr)
+        assert msg in proc.stderr and "Traceback" not in proc.stderr, (body, proc.stderr)
+        assert not (tmp_path / "o").exists(), body
+    proc = run_swatch(0, "pipeline", str(ROOT / "jobs" / "main.toml"), "--out",
+                      str(tmp_path / "g"), "--stages", "generate", cwd=tmp_path, timeout=120)
+    assert (tmp_path / "g" / "data" / "dataset.json").is_file()
+
+
 def test_train_with_dagger_records_rounds(tmp_path):
     data, feats, model = tmp_path / "data", tmp_path / "feats", tmp_path / "lin"
     run_swatch(0, "generate", str(ROOT / "jobs" / "tiny.toml"), "--out", str(data),
