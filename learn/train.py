@@ -259,7 +259,7 @@ def params_from_args(args: argparse.Namespace) -> dict:
         if val is None:
             continue
         if kind != args.model:
-            raise SystemExit(f"swatch train: --{flag.replace('_', '-')} is a {kind} option, "
+            raise SystemExit(f"swatch train: error: --{flag.replace('_', '-')} is a {kind} option, "
                              f"not for --model {args.model}")
         params[name] = val
     if args.model in ("forest", "mlp"):

@@ -95,12 +95,12 @@ def select_scenes(dataset, scenes: list[int] | None, split: str | None, split_se
         fractions = {k: fr[k] for k in fr.keys()}
         chosen = [i for i in have if split_of(i, fractions, split_seed) == split]
         if not chosen:
-            raise SystemExit(f"swatch rollout: no accepted scene of {dataset.path} is in split "
-                             f"{split!r}")
+            raise SystemExit(f"swatch rollout: error: no accepted scene of {dataset.path} is "
+                             f"in split {split!r}")
         return chosen
     missing = [i for i in scenes if i not in set(have)]
     if missing:
-        raise SystemExit(f"swatch rollout: scene(s) {missing} not in dataset {dataset.path} "
+        raise SystemExit(f"swatch rollout: error: scene(s) {missing} not in dataset {dataset.path} "
                          f"(accepted: {have[:10]}{' ...' if len(have) > 10 else ''})")
     return sorted(set(scenes))
 
@@ -176,12 +176,12 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("steps", "every", "boundary_layers", "start_frame"):
             val = getattr(args, name)
             if val < (1 if name == "steps" else 0):
-                raise SystemExit(f"swatch rollout: --{name.replace('_', '-')}={val}: must be "
-                                 f"{'>= 1' if name == 'steps' else '>= 0'}")
+                raise SystemExit(f"swatch rollout: error: --{name.replace('_', '-')}={val}: "
+                                 f"must be {'>= 1' if name == 'steps' else '>= 0'}")
         try:
             checkpoints = tuple(int(c) for c in args.checkpoints.split(",") if c.strip())
         except ValueError:
-            raise SystemExit(f"swatch rollout: --checkpoints {args.checkpoints!r}: comma-"
+            raise SystemExit(f"swatch rollout: error: --checkpoints {args.checkpoints!r}: comma-"
                              "separated integers") from None
         _one_thread()
         dataset = Dataset(args.dataset)
