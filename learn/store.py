@@ -121,6 +121,8 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
     write_bytes_atomic(path / wname, data)
     write_bytes_atomic(path / MODEL_JSON, (json.dumps(doc, indent=1, sort_keys=True, default=_json)
                                       + "\n").encode())
+    for other in {w for _, w in KINDS.values()} - {wname}:  # a previous model of another kind
+        (path / other).unlink(missing_ok=True)
     return doc
 
 

@@ -165,6 +165,16 @@ def test_every_model_round_trips_with_identical_predictions(tmp_path, fitted, ki
         assert z.testzip() is None
 
 
+def test_a_model_saved_over_another_kind_leaves_only_its_own_files(tmp_path, fitted):
+    X, models = fitted
+    path = tmp_path / "m"
+    for kind in ("mlp", "forest", "linear"):
+        store.save_model(path, models[kind], {"feature_set": FS, "target": "a_pre"})
+        names = {p.name for p in path.iterdir()}
+        assert names == {"model.json", store.KINDS[kind][1]}, (kind, names)
+    assert np.array_equal(load_model(path).predict(X), models["linear"].predict(X))
+
+
 def test_feature_set_mismatch_and_wrong_width_give_clear_errors(tmp_path, fitted):
     X, models = fitted
     path = _save(tmp_path, models["linear"])
