@@ -31,7 +31,7 @@ def _idle_barrier(comm) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="bench_generate", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="swatch bench generate", description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=str(ROOT / "jobs" / "train.toml"))
     p.add_argument("--scenes", type=int, default=32, help="scenes to generate (default 32)")
     p.add_argument("--scenes-per-shard", type=int, default=2,

@@ -224,6 +224,7 @@ class DatasetConfig:
     n_scenes: int
     seed: int = 0
     scenes_per_shard: int = 4
+    compression: str = "lzf"  # of the shards' x, v, a_pre: lzf, gzip or none (factory.shards)
     split: Split = field(default_factory=Split)
     grid: GridConfig = field(default_factory=GridConfig)
     material: MaterialConfig = field(default_factory=MaterialConfig)
@@ -249,7 +250,8 @@ class DatasetConfig:
     def to_dict(self) -> dict:
         """Plain TOML/JSON-able dict; `load_config(cfg.to_dict()) == cfg`."""
         out: dict[str, Any] = {"name": self.name, "seed": self.seed, "n_scenes": self.n_scenes,
-                               "scenes_per_shard": self.scenes_per_shard}
+                               "scenes_per_shard": self.scenes_per_shard,
+                               "compression": self.compression}
         for sec in SECTIONS:
             obj = getattr(self, sec)
             out[sec] = {f.name: _to_value(getattr(obj, f.name)) for f in fields(obj)}
@@ -354,7 +356,8 @@ def _parse_section(name: str, cls: type, d: Any) -> Any:
     return cls(**kw)
 
 
-TOP_KEYS = {"name", "seed", "n_scenes", "scenes_per_shard"}
+TOP_KEYS = {"name", "seed", "n_scenes", "scenes_per_shard", "compression"}
+COMPRESSIONS = ("lzf", "gzip", "none")
 
 
 def load_config(src: str | Path | Mapping) -> DatasetConfig:
@@ -397,6 +400,11 @@ def _from_dict(d: Mapping) -> DatasetConfig:
             if not (isinstance(v, int) and not isinstance(v, bool)) or v < lo:
                 raise ConfigError(f"{k}: expected an integer >= {lo}, got {v!r}")
             top[k] = v
+    if "compression" in d:
+        if d["compression"] not in COMPRESSIONS:
+            raise ConfigError(f"compression: expected one of {list(COMPRESSIONS)}, got "
+                              f"{d['compression']!r}")
+        top["compression"] = d["compression"]
     if top.get("seed", 0) >= 2**63:
         raise ConfigError(f"seed: {top['seed']} too large (must be < 2**63)")
     secs = {s: _parse_section(s, cls, d.get(s, {})) for s, cls in SECTIONS.items()}

@@ -34,6 +34,13 @@ from swatch.atomic import sha256_file, write_json_atomic  # noqa: F401 (re-expor
 
 LIBVER = ("v110", "v110")
 GZIP_LEVEL = 1  # shuffled float32 physics compresses ~20% at any level; level 1 is 3x faster
+#: `compression` of a dataset config -> h5py filter options for the (frames, V, 3) arrays.
+#: Measured on train.toml scenes (shuffled float32): gzip 1 stores 82% of the raw bytes at
+#: ~60 MB/s, lzf 86% at ~120 MB/s, none 100% at ~400 MB/s (HDF5's share of generation time
+#: 17% / 8% / 3%). lzf is the default; gzip for HDF5 readers without h5py's lzf filter.
+COMPRESSION = {"lzf": {"compression": "lzf", "shuffle": True},
+               "gzip": {"compression": "gzip", "compression_opts": GZIP_LEVEL, "shuffle": True},
+               "none": {}}
 CHUNK_BYTES = 1 << 16
 META_NAME = "dataset.json"
 
@@ -114,19 +121,18 @@ def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
     return (max(1, min(shape[0], CHUNK_BYTES // max(per_frame, 1))), *shape[1:])
 
 
-def _put(group: h5py.Group, name: str, data: np.ndarray) -> None:
+def _put(group: h5py.Group, name: str, data: np.ndarray, compression: str = "lzf") -> None:
     kw: dict[str, Any] = {"track_times": False}
     if data.ndim == 3 and data.size:
-        kw.update(chunks=_chunks(data.shape), compression="gzip",
-                  compression_opts=GZIP_LEVEL, shuffle=True)
+        kw.update(chunks=_chunks(data.shape), **COMPRESSION[compression])
     group.create_dataset(name, data=data, **kw)
 
 
-def _write_scene(scenes: h5py.Group, traj, gt_max: float) -> None:
+def _write_scene(scenes: h5py.Group, traj, gt_max: float, compression: str = "lzf") -> None:
     s = traj.scene
     g = scenes.create_group(scene_key(s.index), track_order=True)
     for name in ("x", "v", "a_pre"):
-        _put(g, name, np.ascontiguousarray(getattr(traj, name), dtype=np.float32))
+        _put(g, name, np.ascontiguousarray(getattr(traj, name), dtype=np.float32), compression)
     _put(g, "rest", np.ascontiguousarray(traj.rest, dtype=np.float32))
     _put(g, "pinned", np.ascontiguousarray(traj.pinned, dtype=bool))
     for k, v in s.to_dict().items():
@@ -186,7 +192,7 @@ def build_shard(out_dir: str | Path, config: DatasetConfig, shard: int, scenes: 
             t1 = time.perf_counter()
             times.simulate += t1 - t0
             if traj is not None:
-                _write_scene(grp, traj, gt_max)
+                _write_scene(grp, traj, gt_max, config.compression)
                 accepted.append(s.index)
                 times.write += time.perf_counter() - t1
             if on_scene is not None:
@@ -257,7 +263,7 @@ def dataset_meta(config: DatasetConfig, records: Iterable[dict]) -> dict:
 
 
 def write_dummy_dataset(path: str | Path, scenes: list[Scene], scenes_per_shard: int = 2,
-                        name: str = "dummy") -> Dataset:
+                        name: str = "dummy", compression: str = "lzf") -> Dataset:
     """Simulate the given (small) scenes with the real solver into a real dataset at `path`.
 
     Scene k of the list becomes scene index k (its `index` field is set to k), so later
@@ -270,7 +276,7 @@ def write_dummy_dataset(path: str | Path, scenes: list[Scene], scenes_per_shard:
     path.mkdir(parents=True, exist_ok=True)
     seed = scenes[0].seed
     config = load_config({"name": name, "seed": seed, "n_scenes": len(scenes),
-                          "scenes_per_shard": scenes_per_shard})
+                          "scenes_per_shard": scenes_per_shard, "compression": compression})
     scenes = [s.replace(index=k) for k, s in enumerate(scenes)]
     records = [build_shard(path, config, sh, [scenes[i] for i in config.shard_range(sh)])
                for sh in range(config.n_shards)]

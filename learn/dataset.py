@@ -235,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
     def extras(fs: FeatureSet) -> str:
         on = [n for n, f in (("own velocity", fs.own_velocity), ("edge distance",
               fs.edge_distance), ("pinned", fs.pinned_flag), ("material", fs.material),
-              ("gravity", fs.gravity)) if f]
+              ("gravity", fs.gravity), ("wind", fs.wind)) if f]
         return f" + {', '.join(on)}" if on else ""
 
     sets = "\n".join(f"  {n:<18} k={fs.k} b={fs.b} {fs.edge}{extras(fs)}: {fs.n_features} "

@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("factory.generate", "simulate randomized scenes into sharded HDF5 (MPI)"),
     "verify": ("factory.verify", "check every shard of a dataset against dataset.json"),
     "features": ("learn.dataset", "distributed feature pass: dataset -> feature shards + stats"),
-    "train": ("swatch.train_cmd", "data-parallel training: linear, knn, forest, mlp (+ DAgger)"),
+    "train": ("swatch.train_cmd", "training: linear, knn, forest, mlp, spring (+ DAgger)"),
     "rollout": ("rollout.cli", "learned rollout of scenes: metrics.json + VTK series"),
     "evaluate": ("rollout.evaluate", "roll a model out on held-out scenes, summarise metrics"),
     "report": ("rollout.report", "speed vs accuracy, stability and capacity report"),

@@ -55,12 +55,12 @@ def close32(a, b, scale):
 # ============================================================================ definition
 @pytest.mark.parametrize("k,b,edge", LAYOUTS)
 @pytest.mark.parametrize("rows,cols", SHAPES)
-def test_prefix_sums_equal_naive_loop(k, b, edge, rows, cols):
-    orient = ("vertical", "horizontal", "tilted")[(rows + cols) % 3]
+@pytest.mark.parametrize("orient", ["vertical", "horizontal", "tilted"])
+def test_prefix_sums_equal_naive_loop(k, b, edge, rows, cols, orient):
     scene = Scene(rows=rows, cols=cols, orientation=orient, tilt=0.35, spacing=0.07)
     fs = FeatureSet("t", k=k, b=b, edge=edge, own_velocity=True, edge_distance=True,
                     pinned_flag=True, material=True, gravity=True)
-    x, v = random_state(scene, rows * 100 + cols)
+    x, v = random_state(scene, rows * 100 + cols + len(orient))
     got = fs.compute(x, v, scene)
     ref = naive_features(fs, x, v, scene)
     assert got.dtype == np.float32 and got.shape == (rows * cols, fs.n_features)

@@ -60,6 +60,17 @@ def test_job_config_errors_name_the_key(tmp_path):
         load_job(bad)
 
 
+def test_shipped_jobs_parse_with_every_stage_option_valid(tmp_path):
+    from swatch.pipeline import check_commands, commands
+
+    jobs = sorted((ROOT / "jobs").glob("*pipeline*.toml")) + [ROOT / "jobs" / "main.toml"]
+    assert len(jobs) >= 2
+    for job in jobs:
+        cmds = commands(load_job(job), tmp_path)
+        check_commands(cmds, job)
+        assert [c[0] for c in cmds][:2] == ["generate", "features"], job
+
+
 def test_every_stage_option_is_checked_before_the_first_stage_runs(tmp_path):
     """A typo in the last stage's table fails at once (nothing generated), from any
     directory; the shipped job's relative dataset config resolves from elsewhere too."""
