@@ -341,14 +341,15 @@ class SpringLaw:
 
 
 def train_spring(dataset, out: str | Path | None, comm=None, scenes: list[int] | None = None,
-                 basis: SpringBasis | None = None, frame_stride: int = 1) -> SpringLaw:
+                 basis: SpringBasis | None = None, frame_stride: int = 1,
+                 meta: dict | None = None) -> SpringLaw:
     """Fit on a `factory.shards.Dataset`'s scenes (rank r takes every size-th scene); save."""
     ids = list(dataset.scene_indices) if scenes is None else list(scenes)
     rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
     mine = (dataset.read_scene(i) for i in ids[rank::size])
     law = SpringLaw(basis or SpringBasis()).fit_scenes(mine, comm, frame_stride)
     if out is not None and rank == 0:
-        law.save(out, {"dataset": str(Path(dataset.path).resolve())})
+        law.save(out, {"dataset": str(Path(dataset.path).resolve()), **(meta or {})})
     if comm is not None:
         comm.Barrier()
     return law

@@ -146,6 +146,8 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
         "feature_set": feats.feature_set.to_dict(), "stats": feats.stats,
         "target": feats.target, "training_checksum": feats.checksum,
         "features_path": str(Path(feats_path).resolve()), "metrics": metrics,
+        # the feature pass's scene splits: `swatch rollout --split` takes its scenes from here
+        "splits": feats.meta.get("splits"), "source": feats.meta.get("source"),
         "training": {"seconds": t_fit, "load_seconds": t_load, "val_seconds": t_val,
                      "ranks": size, "rows": n_clean + (noise_info["rows"] if noise_info else 0),
                      "clean_rows": n_clean, "max_rows": max_rows, "noise": noise_info,

@@ -78,17 +78,36 @@ def model_fingerprint(spec: str) -> str:
     return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "missing"
 
 
-def select_scenes(dataset, scenes: list[int] | None, split: str | None, split_seed: int = 0
-                  ) -> list[int]:
+def recorded_splits(spec: str) -> dict | None:
+    """The feature pass's scene splits a trained model records (None for `physics` or a model
+    written before models recorded them)."""
+    p = Path(spec) / "model.json"
+    try:
+        splits = json.loads(p.read_text()).get("splits")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return splits if isinstance(splits, dict) else None
+
+
+def select_scenes(dataset, scenes: list[int] | None, split: str | None, split_seed: int = 0,
+                  recorded: dict | None = None) -> list[int]:
     """The scene ids asked for, checked against the dataset's accepted scenes.
 
-    A split is the feature pass's: `learn.features.split_of` over the dataset config's split
-    fractions with the same seed as `swatch features --split-seed` (default 0).
+    A split is the one the model was trained with (`recorded`, the feature pass's lists, so
+    `--split test` never picks a scene the model trained on, whatever `--split-fractions` the
+    features used); without a record, `learn.features.split_of` over the dataset config's
+    split fractions with the seed of `swatch features --split-seed` (default 0).
     """
     have = list(dataset.scene_indices)
     if split is not None:
         if split == "all":
             return have
+        if recorded is not None and split in recorded:
+            chosen = sorted(set(int(i) for i in recorded[split]) & set(have))
+            if not chosen:
+                raise SystemExit(f"swatch rollout: error: none of the model's {split!r} scenes "
+                                 f"{list(recorded[split])[:8]} is in {dataset.path}")
+            return chosen
         from learn.features import split_of
 
         fr = dataset.config.split
@@ -185,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
                              "separated integers") from None
         _one_thread()
         dataset = Dataset(args.dataset)
-        scenes = select_scenes(dataset, args.scene, args.split, args.split_seed)
+        scenes = select_scenes(dataset, args.scene, args.split, args.split_seed,
+                               recorded_splits(args.model))
         model = load_rollout_model(args.model)
         single = len(scenes) == 1
         fp = {"model": str(args.model), "model_sha256": model_fingerprint(args.model),

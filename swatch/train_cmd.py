@@ -49,10 +49,12 @@ def train_spring(args: argparse.Namespace, comm) -> None:
     from learn.spring import train_spring as fit
 
     ds = Dataset(args.dataset)
-    scenes = FeatureData(args.feats).require_scenes(ds)
+    feats = FeatureData(args.feats)
+    scenes = feats.require_scenes(ds)
     law = fit(ds, args.out, comm, scenes,
               SpringBasis(material=not args.spring_blind),
-              frame_stride=args.spring_frame_stride)
+              frame_stride=args.spring_frame_stride,
+              meta={"splits": feats.meta.get("splits"), "source": feats.meta.get("source")})
     if comm.Get_rank() == 0:
         print(f"swatch train: spring law on {len(scenes)} train scenes, "
               f"{len(law.coef_)} coefficients -> {args.out}")

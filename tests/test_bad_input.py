@@ -115,3 +115,27 @@ def test_malformed_records_are_named_and_an_unreadable_dataset_json_is_rebuilt(t
                       timeout=60)
     assert proc.returncode == 2 and str(tmp_path) in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_rollout_split_is_the_one_the_model_was_trained_with(tmp_path):
+    """Features split with other fractions and seed than the dataset config's: `--split test`
+    must roll out exactly the features' test scenes, never a scene the model trained on."""
+    import json
+
+    from learn.train import train_model
+
+    scenes = [Scene(rows=5, cols=6, n_steps=20, save_every=10, index=i, perturbation=0.1)
+              for i in range(10)]
+    ds = write_dummy_dataset(tmp_path / "data", scenes, scenes_per_shard=5)
+    feats = tmp_path / "feats"
+    run_pass(ds.path, feats, world(), set_name="study-k3b3", split_seed=3,
+             split_fractions=(0.4, 0.2, 0.4))
+    splits = json.loads((feats / "features.json").read_text())["splits"]
+    train_model(feats, "linear", {}, tmp_path / "lin", None, log=lambda *a: None)
+    run_swatch(0, "rollout", str(tmp_path / "lin"), "--dataset", str(ds.path), "--split",
+               "test", "--steps", "3", "--no-vtk", "--no-cost", "--out", str(tmp_path / "r"),
+               timeout=120)
+    done = sorted(r["scene"] for r in json.loads((tmp_path / "r" / "metrics.json")
+                                                  .read_text())["scenes"])
+    assert done == sorted(splits["test"]) and done
+    assert not set(done) & set(splits["train"])
