@@ -118,6 +118,9 @@ class GenerateResult:
 
 def _prepare(out: Path, config: DatasetConfig, overwrite: bool) -> str | None:
     """Rank 0: make the directory, refuse a foreign dataset, clear dead temporaries."""
+    for other, what in (("features.json", "feature directory"), ("model.json", "model")):
+        if (out / other).exists():  # never mix a dataset into another stage's output
+            return f"{out} holds a {what} ({other}), not a dataset: use another --out"
     out.mkdir(parents=True, exist_ok=True)
     meta = out / sh.META_NAME
     want = sh.config_sha256(config)

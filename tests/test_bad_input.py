@@ -139,3 +139,16 @@ def test_rollout_split_is_the_one_the_model_was_trained_with(tmp_path):
                                                   .read_text())["scenes"])
     assert done == sorted(splits["test"]) and done
     assert not set(done) & set(splits["train"])
+
+
+def test_generate_never_writes_into_another_stages_directory(tmp_path):
+    from pathlib import Path
+
+    tiny = Path(__file__).resolve().parents[1] / "jobs" / "tiny.toml"
+    ds = _dataset(tmp_path / "data")
+    run_pass(ds.path, tmp_path / "feats", world(), set_name="study-k3b3", **SPLIT)
+    before = sorted(p.name for p in (tmp_path / "feats").iterdir())
+    proc = run_swatch(0, "generate", str(tiny), "--out", str(tmp_path / "feats"), check=False,
+                      timeout=60)
+    assert proc.returncode == 2 and "feature directory" in proc.stderr
+    assert sorted(p.name for p in (tmp_path / "feats").iterdir()) == before
