@@ -1,17 +1,20 @@
 """Ridge regression solved exactly from all-reduced normal equations.
 
-Each rank forms AᵀA and AᵀT in float64 from its own rows (A = standardised features plus a
-column of ones for the intercept, T = standardised targets), one Allreduce sums them, and every
-rank solves the same small system. The solution is the least-squares fit of all rows together,
-so it does not depend on how rows are spread over ranks (only on float64 summation order,
-~1e-15 relative). The penalty `alpha` acts on the standardised weights, never on the intercept,
-with scikit-learn's scaling (objective ||T - A w||² + alpha ||w||²).
+AᵀA and AᵀT are formed in float64 (A = standardised features plus a column of ones for the
+intercept, T = standardised targets) over fixed global row blocks, added in block order
+(`learn.ordered`), and every rank solves the same small system. The solution is the
+least-squares fit of all rows together and bit-identical for any number of ranks (given the
+stats of stats.json, which the feature pass merges exactly). The penalty `alpha` acts on the
+standardised weights, never on the intercept, with scikit-learn's scaling (objective
+||T - A w||² + alpha ||w||²).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
+from learn.ordered import ordered_sum
 from learn.scaling import Standardizer, allreduce_sum, check_xy
 
 
@@ -33,27 +36,28 @@ class RidgeRegressor:
             raise ValueError(f"alpha must be a finite number >= 0, got {self.alpha!r}")
         sc = Standardizer.from_fit(X, Y, comm, stats)
         F = X.shape[1]
-        AtA = np.zeros((F + 1, F + 1))
-        AtT = np.zeros((F + 1, Y.shape[1]))
-        # Chunked so the float64 copy never exceeds ~64 MB whatever the shard size.
-        step = max(1, (8 << 20) // max(F + 1, 1))
-        for s in range(0, X.shape[0], step):
-            Z = sc.tx(X[s:s + step])
-            A = np.hstack([Z, np.ones((Z.shape[0], 1))])
-            AtA += A.T @ A
-            AtT += A.T @ sc.ty(Y[s:s + step])
-        n, AtA, AtT = allreduce_sum(comm, np.array([X.shape[0]], np.float64), AtA, AtT)
+        (n,) = allreduce_sum(comm, np.array([X.shape[0]], np.float64))
         if n[0] == 0:
             raise ValueError("linear fit: no training rows on any rank")
+
+        def gram(Xb, Yb):
+            A = np.hstack([sc.tx(Xb), np.ones((Xb.shape[0], 1))])
+            return A.T @ A, A.T @ sc.ty(Yb)
+
+        # fixed row blocks added in a fixed order: the same bits on any number of ranks
+        AtA, AtT = ordered_sum(comm, (X, Y), gram)
         if not self.fit_intercept:  # drop the ones column: the model passes through the mean
             AtA, AtT = AtA[:F, :F], AtT[:F]
         M = AtA + self.alpha * np.diag(np.r_[np.ones(F), np.zeros(AtA.shape[0] - F)])
-        try:
-            W = np.linalg.solve(M, AtT)
-            if not np.all(np.isfinite(W)):
-                raise np.linalg.LinAlgError
-        except np.linalg.LinAlgError:  # singular (alpha = 0, collinear features): min-norm
-            W = np.linalg.lstsq(M, AtT, rcond=None)[0]
+        # LAPACK on one thread: its result, like BLAS sums, depends on the thread count, and
+        # these systems are ill-conditioned enough (cond ~1e9 on stencil features) to show it
+        with threadpool_limits(1, user_api="blas"):
+            try:
+                W = np.linalg.solve(M, AtT)
+                if not np.all(np.isfinite(W)):
+                    raise np.linalg.LinAlgError
+            except np.linalg.LinAlgError:  # singular (alpha = 0, collinear features)
+                W = np.linalg.lstsq(M, AtT, rcond=None)[0]  # min-norm
         w, b = W[:F], (W[F] if self.fit_intercept else np.zeros(Y.shape[1]))
         self.coef_std_ = w
         self.intercept_std_ = b

@@ -77,3 +77,37 @@ def test_an_error_every_rank_hits_is_printed_once_even_if_rank_zero_is_late(tmp_
     assert proc.returncode == 2
     assert proc.stderr.count("swatch demo: error: bad key: wind.speeed") == 1
     assert "rank 0 result line" in proc.stdout
+
+
+_ORDERED = """
+import sys
+import numpy as np
+from mpi4py import MPI
+from learn.ordered import ordered_sum
+comm = MPI.COMM_WORLD
+rng = np.random.default_rng(5)
+X = rng.normal(size=(103, 4)) * np.logspace(-8, 8, 4)
+fn = lambda a: (a.T @ a, a.sum(0))
+ref = ordered_sum(None, (X,), fn, block=7)
+size, rank = comm.Get_size(), comm.Get_rank()
+for trial in range(6):
+    # uneven contiguous shares in rank order: empty ranks, ranks smaller than a block
+    cuts = np.sort(np.random.default_rng(trial).integers(0, 104, size - 1))
+    if trial == 0:
+        cuts = np.full(size - 1, 50)  # all but two ranks empty
+    lo, hi = np.r_[0, cuts, 103][rank], np.r_[0, cuts, 103][rank + 1]
+    got = ordered_sum(comm, (X[lo:hi],), fn, block=7)
+    assert all(np.array_equal(g, r) for g, r in zip(got, ref, strict=True)), trial
+if rank == 0:
+    print("OK")
+"""
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_ordered_sum_is_bit_identical_for_any_rank_count_and_split(tmp_path, n):
+    """Fixed blocks in a fixed order give the serial bits whatever the ranks hold (empty ranks,
+    shares smaller than a block, blocks spanning several ranks)."""
+    script = tmp_path / "ordered.py"
+    script.write_text(_ORDERED)
+    out = run_mpi(n, [str(script)], timeout=120).stdout
+    assert "OK" in out

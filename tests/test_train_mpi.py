@@ -54,9 +54,14 @@ def compare_fits(comm) -> dict:
     serial = rank == 0
 
     lin = RidgeRegressor(alpha=1e-3).fit(Xl, Yl, comm=comm)
+    lin_s = RidgeRegressor(alpha=1e-3).fit(Xl, Yl, comm=comm, stats=stats)
     if serial:
         ref = RidgeRegressor(alpha=1e-3).fit(X, Y)
         out["linear_rel"] = max(rel(lin.coef_, ref.coef_), rel(lin.intercept_, ref.intercept_))
+        ref_s = RidgeRegressor(alpha=1e-3).fit(X, Y, stats=stats)
+        out["linear_bitwise_with_stats"] = bool(np.array_equal(lin_s.coef_, ref_s.coef_) and
+                                                np.array_equal(lin_s.intercept_,
+                                                               ref_s.intercept_))
 
     mlp_kw = {"hidden": 32, "depth": 2, "epochs": 3, "batch_size": 96, "lr": 3e-3, "seed": 4}
     for backend in ("gloo", "mpi"):
@@ -97,7 +102,8 @@ def two_rank_fits():
 
 def test_linear_two_ranks_equal_one_rank(two_rank_fits):
     assert two_rank_fits["size"] == 2
-    assert two_rank_fits["linear_rel"] < 1e-8
+    assert two_rank_fits["linear_rel"] < 1e-8  # stats merged from the data: round-off
+    assert two_rank_fits["linear_bitwise_with_stats"]  # stats.json's: the same bits
 
 
 @pytest.mark.parametrize("backend", ["gloo", "mpi"], ids=["gloo", "mpi4py"])  # not "mpi":
@@ -147,7 +153,7 @@ def test_swatch_train_under_mpiexec_matches_serial(tmp_path):
     two = load_model(tmp_path / "lin2", feature_set=feats.feature_set)
     assert two.meta["training"]["ranks"] == 2
     assert two.meta["training_checksum"] == feats.checksum
-    assert rel(two.estimator.coef_, ref.estimator.coef_) < 1e-8
+    assert np.array_equal(two.estimator.coef_, ref.estimator.coef_)  # ordered sums: bitwise
     assert two.meta["metrics"]["val"]["rmse"] == pytest.approx(
         ref.meta["metrics"]["val"]["rmse"], rel=1e-8)
     # mlp: same global batches -> the same model within float tolerance
