@@ -16,9 +16,9 @@ its errors compound. Each round here:
 `learn` never imports `rollout`; `swatch train --dagger ROUNDS` calls `run_dagger` through a
 thin wrapper. Collective: every rank calls it; ranks share the scenes of each round's
 rollouts; rows are gathered and written by rank 0 in a fixed order (scenes sorted), so the
-collected states do not depend on the rank count. The models do, at float round-off: the base
-fit's all-reduced sums differ by ~3e-15 between rank counts (linear), and rollouts of cloth
-amplify that (round metrics seen to differ at 1e-9 between 1 and 2 ranks).
+collected states do not depend on the rank count. A linear model's rounds are bit-identical for
+any rank count (its fit sums in a fixed order, `learn.ordered`); an MLP's differ at float
+round-off (gradients all-reduced), which rollouts of cloth amplify.
 """
 
 from __future__ import annotations

@@ -112,6 +112,13 @@ def test_train_with_dagger_records_rounds(tmp_path):
     assert r0["rows_added"] > 0
     assert all(0 < r["stable_steps"] <= 60 for r in r0["rollouts"])
     assert "final" in dag and len(dag["final"]["rollouts"]) == 2
+    # the same rounds on one rank: a linear DAgger run is bit-identical for any rank count
+    run_swatch(0, "train", str(feats), "--model", "linear", "--out", str(tmp_path / "lin1"),
+               "--dataset", str(data), "--dagger", "1", "--dagger-steps", "60",
+               "--dagger-scenes", "0", "1", timeout=600)
+    one = json.loads((tmp_path / "lin1" / "model.json").read_text())
+    assert one["weights"]["sha256"] == meta["weights"]["sha256"]
+    assert one["dagger"]["rounds"] == dag["rounds"]
 
 
 def test_swatch_train_spring_law_is_rank_independent_and_stays_on_the_truth(tmp_path):
