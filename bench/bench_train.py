@@ -12,8 +12,10 @@ Wall-clock ratios need two idle cores; the busiest rank's CPU-time ratio is prin
 (it ignores time stolen by other jobs, but counts busy-polling in collectives as work, so for
 the MLP it stays near 1). 1- and 2-rank trials alternate; the best of each is kept.
 
-"mlp no-comm ceil." times the per-rank share of a global batch with no communication at all:
-the best 2-rank ratio this machine allows at that moment (compare the mlp ratio with it).
+"mlp (gloo)" is the same job with the gradients summed by torch.distributed's gloo instead of
+mpi4py's Allreduce (the default since gloo measured slower here). "mlp no-comm ceil." times the
+per-rank share of a global batch with no communication at all: the best 2-rank ratio this
+machine allows at that moment (compare the mlp ratios with it).
 
 Part 2: prediction cost per vertex of each family, one thread, in process, on a batch of one
 64x64 cloth's vertices (4096 rows, the size of a rollout step), median of repeats.
@@ -137,7 +139,9 @@ def bench_training(rows: int, features: int, mlp_cfg: dict, forest_rows: int,
                    forest_cfg: dict, trials: int = 2, only: str | None = None) -> list[dict]:
     res = []
     for label, kind, n_rows, cfg, key, target in (
-            ("mlp", "mlp", rows, mlp_cfg, "rows_per_s", 1.6),
+            ("mlp (mpi, default)", "mlp", rows, {**mlp_cfg, "backend": "mpi"}, "rows_per_s",
+             1.6),
+            ("mlp (gloo)", "mlp", rows, {**mlp_cfg, "backend": "gloo"}, "rows_per_s", 1.6),
             ("mlp no-comm ceil.", "ceiling", rows, mlp_cfg, "rows_per_s", None),
             ("forest rows=all", "forest", forest_rows, {**forest_cfg, "rows": "all"},
              "trees_per_s", 1.8),

@@ -4,13 +4,16 @@ Equivalence with one rank by construction: the global row order is the concatena
 ranks' rows in rank order; every epoch draws ONE permutation of all N rows from
 default_rng([seed, epoch]), and global batch b is the same set of rows whatever the rank count.
 Each rank computes the summed squared error of the batch rows it holds, gradients are summed
-across ranks (torch.distributed gloo all_reduce, or mpi4py Allreduce with backend="mpi") and
-divided by the GLOBAL batch size, so every rank applies the same step as a single rank would, up
-to float32 summation order. Ranks start from the same seeded weights (then broadcast from rank
-0) and hold identical models throughout.
+across ranks (mpi4py Allreduce, backend="mpi", the default; or torch.distributed's gloo
+all_reduce, backend="gloo") and divided by the GLOBAL batch size, so every rank applies the
+same step as a single rank would, up to float32 summation order. Ranks start from the same
+seeded weights (then broadcast from rank 0) and hold identical models throughout.
 
-The process group is initialised from the MPI ranks: rank 0 picks a free port and broadcasts it
-with mpi4py; the address is $MASTER_ADDR, else 127.0.0.1 when all ranks share a host, else rank
+Default by measurement (`swatch bench train`, 2 ranks on this 2-core machine): gloo gave
+1.23-1.74x over five runs (cause not isolated: its localhost transport, with two compute
+ranks on two cores), mpi4py's Allreduce 1.75-1.89x in the same runs. For gloo,
+the process group is initialised from the MPI ranks: rank 0 picks a free port and broadcasts
+it with mpi4py; the address is $MASTER_ADDR, else 127.0.0.1 when all ranks share a host, else rank
 0's host name. A checkpoint (model + optimiser state + epoch, torch format read back with
 weights_only=True) is written atomically after every epoch; a rerun of the same fit resumes
 from it and ends bit-identical to an uninterrupted run.
@@ -134,7 +137,7 @@ class MLPRegressor:
     def __init__(self, hidden: int = 128, depth: int = 3, activation: str = "relu",
                  lr: float = 1e-3, weight_decay: float = 0.0, batch_size: int = 4096,
                  epochs: int = 20, schedule: str = "cosine", seed: int = 0,
-                 backend: str = "gloo"):
+                 backend: str = "mpi"):
         self.hidden = hidden
         self.depth = depth
         self.activation = activation

@@ -221,8 +221,8 @@ def build_parser(extra_kinds: tuple[str, ...] = ()) -> argparse.ArgumentParser:
     g.add_argument("--batch-size", type=int, help="GLOBAL batch, split over ranks (4096)")
     g.add_argument("--epochs", type=int, help="epochs (20)")
     g.add_argument("--schedule", choices=["cosine", "constant"], help="lr schedule")
-    g.add_argument("--backend", choices=["gloo", "mpi"], help="gradient all-reduce: "
-                   "torch.distributed gloo (default) or mpi4py")
+    g.add_argument("--backend", choices=["gloo", "mpi"], help="gradient all-reduce: mpi4py "
+                   "Allreduce (default, faster here) or torch.distributed gloo")
     g = p.add_argument_group("noise injection")
     g.add_argument("--noise", type=float, default=None, metavar="SIGMA",
                    help="position noise, fraction of the rest spacing; labels recomputed by "
