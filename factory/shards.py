@@ -142,12 +142,14 @@ def _write_scene(scenes: h5py.Group, traj, gt_max: float, compression: str = "lz
 
 
 def ground_truth_max_stretch(traj) -> float:
-    """Largest spring stretch of the scene's ground truth: over every solver step as the
-    solver recorded it, or over the saved frames (float64, before the cast) if it did not."""
-    ph = Physics(traj.scene)
-    frames = max(ph.max_stretch(x) for x in traj.x)
+    """Largest spring stretch of the scene's ground truth: over every solver step as
+    `simulate` recorded it (which covers the saved frames); a trajectory built without the
+    record is measured on its saved frames (float64, before the cast)."""
     every = float(getattr(traj, "max_stretch", float("nan")))
-    return max(frames, every) if np.isfinite(every) else frames
+    if np.isfinite(every):
+        return every
+    ph = Physics(traj.scene)
+    return max(ph.max_stretch(x) for x in traj.x)
 
 
 @dataclass
