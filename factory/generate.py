@@ -116,6 +116,19 @@ class GenerateResult:
         return self.write_seconds / busy if busy > 0 else 0.0
 
 
+def _foreign_sidecar(out: Path, config_sha: str) -> str | None:
+    """The first shard sidecar in `out` written for another config (an unreadable sidecar
+    only means its shard is redone), or None."""
+    for side in sorted(out.glob("shard-*.json")):
+        try:
+            rec = json.loads(side.read_text())
+        except ValueError:
+            continue
+        if not (isinstance(rec, dict) and rec.get("config_sha256") == config_sha):
+            return side.name
+    return None
+
+
 def _prepare(out: Path, config: DatasetConfig, overwrite: bool) -> str | None:
     """Rank 0: make the directory, refuse a foreign dataset, clear dead temporaries."""
     for other, what in (("features.json", "feature directory"), ("model.json", "model")):
@@ -131,18 +144,10 @@ def _prepare(out: Path, config: DatasetConfig, overwrite: bool) -> str | None:
                 raise ValueError("not a JSON object")
         except ValueError:
             # An unreadable record is rebuilt from the shards' sidecars if they all come from
-            # this config; sidecars of another config mean someone else's dataset.
-            foreign = []
-            for side in sorted(out.glob("shard-*.json")):
-                try:
-                    rec = json.loads(side.read_text())
-                    ok = isinstance(rec, dict) and rec.get("config_sha256") == want
-                except ValueError:
-                    ok = True  # an unreadable sidecar only means that shard is redone
-                if not ok:
-                    foreign.append(side.name)
-            old = {"config_sha256": want} if not foreign else {
-                "name": f"(unreadable {sh.META_NAME}; {foreign[0]} is from another config)"}
+            # this config; a sidecar of another config means someone else's dataset.
+            foreign = _foreign_sidecar(out, want)
+            old = {"config_sha256": want} if foreign is None else {
+                "name": f"(unreadable {sh.META_NAME}; {foreign} is from another config)"}
         if old.get("config_sha256") != want:
             if not overwrite:
                 return (f"{out} already holds dataset {old.get('name')!r} generated from a "
