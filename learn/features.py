@@ -469,18 +469,21 @@ def _check_state(x: np.ndarray, v: np.ndarray, scene: Scene) -> None:
         raise FeatureError(f"x {x.shape} and v {v.shape} differ in shape")
 
 
-def wind_extras(scene: Scene, times: np.ndarray) -> np.ndarray:
-    """The wind columns for each time: `(T, 4)` = ((drag/m) w(t), drag/m), zero without wind."""
+def wind_row(scene: Scene, t: float) -> tuple[float, float, float, float]:
+    """The wind columns at time t: ((drag/m) w(t), drag/m), zero without wind."""
     from factory.solver import wind_velocity
 
+    if scene.wind == "off" or scene.wind_drag <= 0:
+        return 0.0, 0.0, 0.0, 0.0
+    dm = scene.wind_drag / scene.mass
+    wx, wy, wz = wind_velocity(scene, float(t))
+    return dm * wx, dm * wy, dm * wz, dm
+
+
+def wind_extras(scene: Scene, times: np.ndarray) -> np.ndarray:
+    """The wind columns for each time: `(T, 4)`, one `wind_row` per time."""
     times = np.atleast_1d(np.asarray(times, dtype=np.float64))
-    out = np.zeros((times.shape[0], 4))
-    if scene.wind != "off" and scene.wind_drag > 0:
-        dm = scene.wind_drag / scene.mass
-        for q, t in enumerate(times):
-            out[q, :3] = dm * wind_velocity(scene, float(t))
-        out[:, 3] = dm
-    return out
+    return np.array([wind_row(scene, t) for t in times], dtype=np.float64).reshape(-1, 4)
 
 
 def frame_times(fs: FeatureSet, scene: Scene, n_frames: int, t) -> np.ndarray | None:
@@ -572,12 +575,8 @@ class BoundFeatures:
         V = scene.rows * scene.cols
         self._frames = np.zeros(V, dtype=np.int64)
         self._verts = np.arange(V, dtype=np.int64)
-        self._drag_m = (scene.wind_drag / scene.mass
-                        if scene.wind != "off" and scene.wind_drag > 0 else 0.0)
 
     def __call__(self, x: np.ndarray, v: np.ndarray, t: float | None = None) -> np.ndarray:
-        from factory.solver import wind_velocity
-
         fs, V = self.fs, self._verts.shape[0]
         x, v = np.asarray(x), np.asarray(v)
         if x.shape != (V, 3) or v.shape != (V, 3):
@@ -589,12 +588,7 @@ class BoundFeatures:
             if t is None or not np.isfinite(t):
                 raise FeatureError(f"feature set {fs.name} includes wind: pass the state's "
                                    f"time t (got {t!r})")
-            n = fs.n_features
-            if self._drag_m:
-                out[:, n - 4:n - 1] = self._drag_m * np.asarray(wind_velocity(self.scene, t))
-                out[:, n - 1] = self._drag_m
-            else:
-                out[:, n - 4:] = 0.0
+            out[:, fs.n_features - 4:] = wind_row(self.scene, t)
         return out
 
 
