@@ -111,8 +111,7 @@ def process_shard(ds, info, position: int, out: Path, opts: dict, force: bool,
                          sort_keys=True)
     if not force:
         entry = _existing(out / name, options)
-        if entry is not None and (recorded is None or name not in recorded
-                                  or recorded[name] == entry["sha256"]):
+        if entry is not None and (recorded or {}).get(name, entry["sha256"]) == entry["sha256"]:
             entry["reused"] = True
             return entry
     problem = verify_shard(ds.path, info, ds.config)

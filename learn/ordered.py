@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 #: rows per block: large enough that the per-block BLAS call is efficient, small enough
 #: that the rows moved across a rank boundary (< BLOCK) are cheap
@@ -49,11 +50,11 @@ def ordered_sum(comm, arrays: tuple[np.ndarray, ...],
 
     # the head of my rows continues a block that starts on an earlier rank: send it there
     head_end = min(hi, -(-lo // block) * block)
-    reqs = []
+    sent = None
     if head_end > lo and owner(lo) != rank:
         k = head_end - lo
-        reqs.append(comm.isend(tuple(np.ascontiguousarray(a[:k]) for a in arrays),
-                               dest=owner(lo), tag=_TAG_ROWS))
+        sent = comm.isend(tuple(np.ascontiguousarray(a[:k]) for a in arrays), dest=owner(lo),
+                          tag=_TAG_ROWS)
         arrays = tuple(a[k:] for a in arrays)
         lo = head_end
     # the tail of my last block may continue on later ranks: receive their heads, in order
@@ -71,8 +72,8 @@ def ordered_sum(comm, arrays: tuple[np.ndarray, ...],
             arrays = tuple(np.concatenate([a, *(t[i] for t in tails)])
                            for i, a in enumerate(arrays))
     mine = _blocks(arrays, lo, hi, block, block_fn) if hi > lo else []
-    for r in reqs:
-        r.wait()
+    if sent is not None:
+        sent.wait()
     # fold along the chain of ranks that own blocks, then share the total
     owners = [r for r in range(size) if _owns_a_block(int(starts[r]), int(starts[r + 1]), block)]
     if not owners:
@@ -98,8 +99,6 @@ def _blocks(arrays, lo: int, hi: int, block: int, block_fn) -> list[tuple[np.nda
     BLAS runs on one thread here: a multi-threaded matrix product splits its sums by thread
     count (a serial run with 2 BLAS threads differed from 1-thread MPI ranks in the last bit).
     """
-    from threadpoolctl import threadpool_limits
-
     out = []
     with threadpool_limits(1, user_api="blas"):
         for s in range(lo, hi, block):

@@ -129,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="swatch rollout",
         description="Roll a trained model (or the physics) out on dataset scenes: step it "
                     "inside the solver loop, compare with the ground truth every step, stop "
-                    "at the first unstable state (DESIGN's stable_steps), and write "
+                    "at the first unstable state (the stable_steps rules), and write "
                     "metrics.json plus ParaView VTK series (rollout.pvd beside truth.pvd).",
         epilog="Open OUT/rollout.pvd and OUT/truth.pvd in ParaView; colour by 'error'.")
     p.add_argument("model", nargs="?", help="model directory (model.json) or 'physics'")
