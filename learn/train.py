@@ -261,8 +261,8 @@ def params_from_args(args: argparse.Namespace) -> dict:
         if val is None:
             continue
         if kind != args.model:
-            raise ValueError(f"--{flag.replace('_', '-')} is a {kind} option, not for --model "
-                             f"{args.model}")
+            raise SystemExit(f"swatch train: error: --{flag.replace('_', '-')} is a {kind} option, "
+                             f"not for --model {args.model}")
         params[name] = val
     if args.model in ("forest", "mlp"):
         params["seed"] = args.seed

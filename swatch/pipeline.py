@@ -175,8 +175,8 @@ def check_commands(cmds: list[tuple[str, str, list[str]]], path: str | Path) -> 
 
             try:
                 params_from_args(args)
-            except ValueError as e:
-                fail(str(e))
+            except SystemExit as e:
+                fail(str(e).removeprefix("swatch train: error: "))
 
 
 def run_job(job: Job, out: Path, comm, stages: tuple[str, ...] | None = None) -> None:
