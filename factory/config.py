@@ -13,11 +13,11 @@ Each parameter reads its own fixed slot of one vector of uniforms, so a scene de
 Realistic material (DESIGN, "Physics"): real cloth stretches a few percent under its own weight.
 The sampler draws a target weight strain and derives `k_struct` from the weight the top springs
 carry for the scene's size, pin pattern, mass and spacing (`top_spring_load`); shear and bending
-stiffness are ratios of `k_struct`. The explicit step bounds stiffness/mass at the scene's dt: when
-the derived stiffness exceeds `stability_margin` times the stable maximum (large cloths hanging
-from corners concentrate the whole weight in a few springs), it is lowered to that maximum and
-the Provot strain limit (`material.strain_limit`) holds the residual strain. Every sampled scene
-passes `Scene.validate()` by construction.
+stiffness are ratios of `k_struct`. That stiffness is never lowered to fit the time step: the
+scene is stepped in `substeps` substeps of `dt`, the fewest that put the material inside the
+explicit integrator's stability condition (omega^2 dt^2 + 2 gamma dt < 4) with
+`stability_margin` to spare (`material_of`). The Provot strain limit (`material.strain_limit`)
+is only a safety net. Every sampled scene passes `Scene.validate()` by construction.
 """
 
 from __future__ import annotations
@@ -31,9 +31,17 @@ from typing import Any
 
 import numpy as np
 
-from factory.scene import ORIENTATIONS, PIN_MODES, STABILITY_SAFETY, WIND_MODES, Scene
+from factory.scene import (
+    ORIENTATIONS,
+    PIN_MODES,
+    STABILITY_SAFETY,
+    WIND_MODES,
+    Scene,
+    stable_dt,
+)
 
-FORMAT_VERSION = 1
+#: 2: scenes carry `substeps`; Coulomb friction; the strain limit converges and is recorded
+FORMAT_VERSION = 2
 G = 9.81
 
 
@@ -136,17 +144,22 @@ class MaterialConfig:
     weight_strain: Range = _f(_r(0.01, 0.05), "range", 0.0, 1.0, strict_lo=True)
     shear_ratio: Range = _f(_r(0.1, 0.3), "range", 0.0, 10.0)
     bend_ratio: Range = _f(_r(0.01, 0.05), "range", 0.0, 10.0)
-    #: spring damping as a fraction of the largest the explicit step allows at dt
+    #: spring damping as a fraction of the largest stable spring damping at the scene's
+    #: substep (the combined condition omega^2 dt^2 + 2 gamma dt < 4; `material_of`)
     spring_damping: Range = _f(_r(0.0, 0.05), "range", 0.0, 1.0)
     #: global velocity damping c (1/s) of a = a_pre - c v
     damping: Range = _f(_r(0.2, 1.0), "range", 0.0)
-    #: Provot strain limit tau (0 = off): springs longer than (1 + tau) L are shortened
+    #: Provot strain limit tau (0 = off): springs longer than (1 + tau) L are shortened, a
+    #: safety net swept until within strain_tolerance (relative), at most strain_iterations
     strain_limit: float = _f(0.1, "float", 0.0, 10.0)
-    strain_iterations: int = _f(4, "int", 0, 1000)
-    friction: Range = _f(_r(0.0, 0.5), "range", 0.0, 1.0)
+    strain_iterations: int = _f(100, "int", 1, 10000)
+    strain_tolerance: float = _f(1e-3, "float", 0.0, 1.0, strict_lo=True)
+    #: Coulomb friction coefficient of contacts (ground, sphere)
+    friction: Range = _f(_r(0.0, 0.5), "range", 0.0, 10.0)
     #: a scene whose springs stretch past this multiple of their rest length is rejected
     max_stretch: float = _f(3.0, "float", 1.0, math.inf, strict_lo=True)
-    #: derived stiffness is capped at this fraction of the stable maximum at dt
+    #: substeps are chosen so the stiffness and global damping use at most this fraction of
+    #: the stable substep (the rest is the spring damping's room)
     stability_margin: float = _f(0.9, "float", 0.0, 1.0, strict_lo=True)
 
 
@@ -207,6 +220,8 @@ class TimeConfig:
     dt: float = _f(0.001, "float", 0.0, 1.0, strict_lo=True)
     n_steps: Range = _f(_r(300, 300, True), "irange", 1, 10**9)
     save_every: Range = _f(_r(5, 5, True), "irange", 1, 10**9)
+    #: a config whose stiffest scene would need more substeps per dt is refused
+    max_substeps: int = _f(64, "int", 1, 100000)
 
 
 SECTIONS: dict[str, type] = {
@@ -422,11 +437,20 @@ def _validate(cfg: DatasetConfig) -> None:
     if t.save_every.hi > t.n_steps.lo:
         raise ConfigError(f"time.save_every: {t.save_every.to_value()} exceeds the smallest "
                           f"time.n_steps {t.n_steps.lo}")
-    # explicit stability: global damping alone must leave room at dt (Scene.dt_limit)
-    c_max = 2.0 * STABILITY_SAFETY / t.dt
-    if m.damping.hi >= m.stability_margin * c_max:
-        raise ConfigError(f"material.damping: {m.damping.hi:g} 1/s cannot be stable at "
-                          f"time.dt={t.dt:g} (needs < {m.stability_margin * c_max:.4g})")
+    # explicit stability: the stiffest and most damped scene the ranges allow must be
+    # steppable within time.max_substeps (substeps follow the material, never the reverse)
+    by_damping = substeps_for(0.0, m.damping.hi, t.dt, m.stability_margin)
+    if by_damping > t.max_substeps:
+        raise ConfigError(f"material.damping: {m.damping.hi:g} 1/s alone needs {by_damping} "
+                          f"substeps of time.dt={t.dt:g} to be stable, more than "
+                          f"time.max_substeps={t.max_substeps}")
+    worst, where = worst_substeps(cfg)
+    if worst > t.max_substeps:
+        raise ConfigError(
+            f"time.max_substeps: the stiffest scene these ranges allow ({where}) needs {worst} "
+            f"substeps of time.dt={t.dt:g} to be stable, more than {t.max_substeps}; raise "
+            f"material.weight_strain or material.density's lower bound, lower grid.rows / "
+            f"grid.cols, material.damping or time.dt, or raise time.max_substeps")
     if m.max_stretch <= 1.0 + m.strain_limit and m.strain_limit > 0:
         raise ConfigError(f"material.max_stretch: {m.max_stretch:g} is not above the strain "
                           f"limit 1 + {m.strain_limit:g}: every scene would be rejected")
@@ -476,10 +500,68 @@ def effective_springs(pin: str, shear_ratio: float, bend_ratio: float) -> float:
     return 1.0 + shear_ratio + 4.0 * bend_ratio
 
 
-def k_stable_max(mass: float, dt: float, shear_ratio: float, bend_ratio: float) -> float:
-    """Largest k_struct with dt inside the explicit limit (Scene.omega_max, dt_limit)."""
-    w = 2.0 * STABILITY_SAFETY / dt
-    return mass * w * w / (4.0 * (1.0 + shear_ratio + bend_ratio))
+@dataclass(frozen=True)
+class Material:
+    """A scene's material as the sampler derives it (`material_of`)."""
+
+    k_struct: float
+    k_shear: float
+    k_bend: float
+    spring_damping: float
+    substeps: int
+
+
+def substeps_for(omega: float, gamma: float, dt: float, margin: float) -> int:
+    """Fewest substeps n with dt / n within `margin` of Scene.dt_limit (the combined
+    condition omega^2 dt^2 + 2 gamma dt < 4 with STABILITY_SAFETY)."""
+    lim = margin * STABILITY_SAFETY * stable_dt(omega, gamma)
+    n = max(1, math.ceil(dt / lim - 1e-9)) if math.isfinite(lim) else 1
+    while dt / n > lim:
+        n += 1
+    return n
+
+
+def material_of(pin: str, rows: int, cols: int, h: float, mass: float, eps: float,
+                r_sh: float, r_b: float, damping: float, kd_fraction: float, dt: float,
+                margin: float) -> Material:
+    """The stiffness that gives weight strain `eps` (never lowered), the substeps it needs,
+    and the spring damping as a fraction of the largest the substep leaves room for.
+
+    Substeps: the fewest with the stiffness and global damping inside `margin` of the stable
+    substep. Largest stable spring damping at that substep dts: the gamma_max with
+    omega^2 (dts/S)^2 + 2 gamma_max (dts/S) = 4 (S = STABILITY_SAFETY, Scene.dt_limit), of
+    which the global damping takes c and the spring damping 12 kd / m (Scene.gamma_max).
+    """
+    k = top_spring_load(pin, rows, cols, mass) / (h * eps * effective_springs(pin, r_sh, r_b))
+    omega = math.sqrt(4.0 * k * (1.0 + r_sh + r_b) / mass)
+    n = substeps_for(omega, damping, dt, margin)
+    y = (dt / n) / STABILITY_SAFETY
+    gamma_room = (4.0 - omega * omega * y * y) / (2.0 * y)
+    kd_max = max(gamma_room - damping, 0.0) * mass / 12.0
+    return Material(k, r_sh * k, r_b * k, kd_fraction * margin * kd_max, n)
+
+
+def worst_substeps(cfg: DatasetConfig) -> tuple[int, str]:
+    """The most substeps any scene of the config can need, and where: the material at every
+    corner of the ranges that drive it (the substeps are monotone in each)."""
+    g, m, t = cfg.grid, cfg.material, cfg.time
+    best, where = 0, ""
+    for pin in cfg.pin.modes.names:
+        for rows in {g.rows.lo, g.rows.hi}:
+            for cols in {g.cols.lo, g.cols.hi}:
+                for h in {g.spacing.lo, g.spacing.hi}:
+                    for eps in {m.weight_strain.lo, m.weight_strain.hi}:
+                        for r_sh in {m.shear_ratio.lo, m.shear_ratio.hi}:
+                            for r_b in {m.bend_ratio.lo, m.bend_ratio.hi}:
+                                mass = m.density.lo * h * h  # k/m does not depend on it
+                                mat = material_of(pin, int(rows), int(cols), h, mass, eps,
+                                                  r_sh, r_b, m.damping.hi, 0.0, t.dt,
+                                                  m.stability_margin)
+                                if mat.substeps > best:
+                                    best, where = mat.substeps, (
+                                        f"pin {pin}, {int(rows)}x{int(cols)}, spacing {h:g}, "
+                                        f"weight_strain {eps:g}")
+    return best, where
 
 
 def weight_strain_of(scene: Scene) -> float:
@@ -513,16 +595,13 @@ def sample_scene(config: DatasetConfig, seed: int, index: int) -> Scene:
     save_every = min(tm.save_every.draw(U("save_every")), n_steps)
     pin = config.pin.modes.draw(U("pin"))
 
-    # -- material: stiffness from the target weight strain, capped by the stable maximum
+    # -- material: stiffness from the target weight strain (never lowered), substeps from it
     r_sh, r_b = mat.shear_ratio.draw(U("shear_ratio")), mat.bend_ratio.draw(U("bend_ratio"))
     eps = mat.weight_strain.draw(U("weight_strain"))
-    k_need = top_spring_load(pin, rows, cols, mass) / (h * eps * effective_springs(pin, r_sh,
-                                                                                   r_b))
-    k_struct = min(k_need, mat.stability_margin * k_stable_max(mass, dt, r_sh, r_b))
     c = mat.damping.draw(U("damping"))
-    # spring damping: a fraction of the room the stability limit leaves after c
-    kd_max = (mass / 12.0) * (2.0 * STABILITY_SAFETY / dt - c)
-    kd = mat.spring_damping.draw(U("spring_damping")) * mat.stability_margin * max(kd_max, 0.0)
+    material = material_of(pin, rows, cols, h, mass, eps, r_sh, r_b, c,
+                           mat.spring_damping.draw(U("spring_damping")), dt,
+                           mat.stability_margin)
 
     # -- geometry of the hanging cloth: top edge at z = 0, hanging down to -L, width W
     L, W = (rows - 1) * h, (cols - 1) * h
@@ -555,12 +634,15 @@ def sample_scene(config: DatasetConfig, seed: int, index: int) -> Scene:
             kw.update(gust_amplitude=config.wind.gust_amplitude.draw(U("gust_amplitude")),
                       gust_frequency=config.wind.gust_frequency.draw(U("gust_frequency")))
 
-    base = Scene(rows=rows, cols=cols, spacing=h, mass=mass, k_struct=k_struct,
-                 k_shear=r_sh * k_struct, k_bend=r_b * k_struct, spring_damping=kd, damping=c,
-                 pin=pin, wind=wind, orientation=orientation, tilt=tilt, perturbation=pert,
+    base = Scene(rows=rows, cols=cols, spacing=h, mass=mass, k_struct=material.k_struct,
+                 k_shear=material.k_shear, k_bend=material.k_bend,
+                 spring_damping=material.spring_damping, damping=c, pin=pin, wind=wind,
+                 orientation=orientation, tilt=tilt, perturbation=pert,
                  friction=mat.friction.draw(U("friction")), strain_limit=mat.strain_limit,
-                 strain_iterations=mat.strain_iterations, max_stretch=mat.max_stretch, dt=dt,
-                 n_steps=n_steps, save_every=save_every, seed=seed, index=index, **kw)
+                 strain_iterations=mat.strain_iterations,
+                 strain_tolerance=mat.strain_tolerance, max_stretch=mat.max_stretch, dt=dt,
+                 substeps=material.substeps, n_steps=n_steps, save_every=save_every, seed=seed,
+                 index=index, **kw)
     from factory import cloth  # local: cloth imports scene, keep config importable alone
 
     x0 = cloth.initial_positions(base)

@@ -16,8 +16,23 @@ PIN_MODES = ("two_corners", "one_corner", "top_edge", "handle", "none")
 WIND_MODES = ("off", "constant", "gusty")
 ORIENTATIONS = ("horizontal", "vertical", "tilted")
 
-#: Safety factor on the explicit (symplectic Euler) stability limit dt < 2 / omega_max.
+#: Safety factor on the explicit (symplectic Euler) stability limit: a substep may be at most
+#: this fraction of the largest dt that satisfies omega^2 dt^2 + 2 gamma dt < 4.
 STABILITY_SAFETY = 0.9
+
+
+def stable_dt(omega: float, gamma: float) -> float:
+    """Largest dt with omega^2 dt^2 + 2 gamma dt <= 4: the exact limit of symplectic Euler
+    (`v += dt (a - gamma v)`, `x += dt v`) on a mode x'' = -omega^2 x - gamma x'.
+
+    The step matrix has determinant 1 - gamma dt and trace 2 - gamma dt - omega^2 dt^2; its
+    eigenvalues stay inside the unit circle iff 0 < gamma dt < 2 and omega^2 dt^2 + 2 gamma dt
+    < 4 (Jury's conditions). Stiffness and damping share the budget: checking 2 / omega and
+    2 / gamma separately accepts steps that diverge.
+    """
+    if omega <= 0.0:
+        return 2.0 / gamma if gamma > 0 else math.inf
+    return (math.sqrt(gamma * gamma + 4.0 * omega * omega) - gamma) / (omega * omega)
 
 
 class SceneError(ValueError):
@@ -31,6 +46,10 @@ class Scene:
     Springs follow Hooke's law `F = k (|d| - L)` along the spring (k in N/m), with optional
     damping `kd` on the relative velocity along the spring. `damping` is the global velocity
     damping `c` of `a = a_pre - c v`, applied after `a_pre`, the learning target.
+
+    Time: `dt` is the scene's time step (the grid of `n_steps` and of saved frames); the solver
+    advances each step in `substeps` equal substeps of `dt_sub = dt / substeps`, so a stiff
+    material keeps its stiffness and is stepped stably instead of being softened to fit dt.
     """
 
     rows: int = 16
@@ -62,9 +81,11 @@ class Scene:
     sphere_radius: float = 0.0
     friction: float = 0.0
     strain_limit: float = 0.0
-    strain_iterations: int = 4
+    strain_iterations: int = 100
+    strain_tolerance: float = 1e-3
     max_stretch: float = 3.0
     dt: float = 0.001
+    substeps: int = 1
     n_steps: int = 1000
     save_every: int = 10
     seed: int = 0
@@ -85,6 +106,11 @@ class Scene:
         """The cloth's rest width: `max((cols-1) h, (rows-1) h)` (DESIGN's rel_rmse scale)."""
         return max(self.cols - 1, self.rows - 1) * self.spacing
 
+    @property
+    def dt_sub(self) -> float:
+        """The solver's substep: `dt / substeps`."""
+        return self.dt / self.substeps
+
     def omega_max(self) -> float:
         """Upper bound on the highest angular frequency of the spring network at rest.
 
@@ -95,15 +121,24 @@ class Scene:
         """
         return math.sqrt(4.0 * (self.k_struct + self.k_shear + self.k_bend) / self.mass)
 
+    def gamma_max(self) -> float:
+        """Upper bound on the largest damping rate (1/s): the global damping plus the spring
+        damping's largest eigenvalue over the mass (each of the three families' damping
+        matrices is a chain Laplacian like the stiffness, bounded by 4 kd)."""
+        return self.damping + 4.0 * 3 * self.spring_damping / self.mass
+
     def dt_limit(self) -> float:
-        """Largest dt the explicit integrator is guaranteed stable at (with safety factor)."""
-        w = self.omega_max()
-        # damping c and spring damping shrink the limit: dt < 2/w requires (c + damp) dt << 2
-        damp = self.damping + 4.0 * 3 * self.spring_damping / self.mass
-        lim = 2.0 / w if w > 0 else math.inf
-        if damp > 0:
-            lim = min(lim, 2.0 / damp)
-        return STABILITY_SAFETY * lim
+        """Largest substep the explicit integrator is stable at, with the safety factor: the
+        combined condition omega^2 dt^2 + 2 gamma dt < 4 at the bounds of omega and gamma."""
+        return STABILITY_SAFETY * stable_dt(self.omega_max(), self.gamma_max())
+
+    def min_substeps(self) -> int:
+        """The fewest substeps per `dt` that keep this scene's material stable."""
+        lim = self.dt_limit()
+        n = max(1, math.ceil(self.dt / lim - 1e-12)) if math.isfinite(lim) else 1
+        while self.dt / n > lim:
+            n += 1
+        return n
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> Scene:
@@ -121,14 +156,17 @@ class Scene:
                 bad(name, "must be a positive finite number")
         for name in ("k_struct", "k_shear", "k_bend", "spring_damping", "damping",
                      "wind_drag", "gust_amplitude", "gust_frequency", "handle_amplitude",
-                     "handle_frequency", "perturbation", "friction", "strain_limit"):
+                     "handle_frequency", "perturbation", "friction", "strain_limit",
+                     "strain_tolerance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 bad(name, "must be a non-negative finite number")
         if self.k_struct <= 0:
             bad("k_struct", "structural springs must have positive stiffness")
-        if self.friction > 1:
-            bad("friction", "must be in [0, 1]")
+        if self.friction > 10:
+            bad("friction", "must be a Coulomb coefficient in [0, 10]")
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            bad("substeps", "must be an integer >= 1")
         if self.pin not in PIN_MODES:
             bad("pin", f"must be one of {PIN_MODES}")
         if self.wind not in WIND_MODES:
@@ -159,12 +197,15 @@ class Scene:
                 bad("ground_height", f"the cloth starts below the ground (lowest vertex at "
                     f"z={zmin:.4g}); place the ground below the cloth")
         lim = self.dt_limit()
-        if self.dt > lim:
+        if self.dt_sub > lim:
             raise SceneError(
-                f"scene {self.index}: dt={self.dt!r} exceeds the explicit stability limit "
-                f"{lim:.3g} s for k_struct={self.k_struct}, k_shear={self.k_shear}, "
-                f"k_bend={self.k_bend}, mass={self.mass} (omega_max={self.omega_max():.4g} "
-                f"rad/s); lower dt or the stiffness, or raise the mass"
+                f"scene {self.index}: the substep dt/substeps = {self.dt!r}/{self.substeps} = "
+                f"{self.dt_sub:.4g} s exceeds the explicit stability limit {lim:.4g} s for "
+                f"k_struct={self.k_struct}, k_shear={self.k_shear}, k_bend={self.k_bend}, "
+                f"spring_damping={self.spring_damping}, damping={self.damping}, "
+                f"mass={self.mass} (omega_max={self.omega_max():.4g} rad/s, gamma_max="
+                f"{self.gamma_max():.4g} 1/s, omega^2 dt^2 + 2 gamma dt < 4); use substeps >= "
+                f"{self.min_substeps()}, or lower the stiffness or damping"
             )
         return self
 

@@ -130,6 +130,7 @@ def _put(group: h5py.Group, name: str, data: np.ndarray, compression: str = "lzf
 
 def _write_scene(scenes: h5py.Group, traj, gt_max: float, compression: str = "lzf") -> None:
     s = traj.scene
+    strain = dict(getattr(traj, "strain", {}) or {})
     g = scenes.create_group(scene_key(s.index), track_order=True)
     for name in ("x", "v", "a_pre"):
         _put(g, name, np.ascontiguousarray(getattr(traj, name), dtype=np.float32), compression)
@@ -139,6 +140,8 @@ def _write_scene(scenes: h5py.Group, traj, gt_max: float, compression: str = "lz
         g.attrs[k] = np.asarray(v, dtype=np.float64) if isinstance(v, list) else v
     g.attrs["scene_json"] = s.to_json()
     g.attrs["gt_max_stretch"] = float(gt_max)
+    for k, v in sorted(strain.items()):  # the strain limit's work (solver.strain_record)
+        g.attrs[f"strain_limit_{k}"] = v
 
 
 def ground_truth_max_stretch(traj) -> float:
@@ -171,7 +174,7 @@ def build_shard(out_dir: str | Path, config: DatasetConfig, shard: int, scenes: 
     first, stop = config.shard_range(shard).start, config.shard_range(shard).stop
     final = out_dir / shard_name(shard)
     tmp = out_dir / f".{shard_name(shard)}.{os.getpid()}.tmp"
-    accepted, rejected = [], []
+    accepted, rejected, activity = [], [], []
     t0 = time.perf_counter()
     f = h5py.File(tmp, "w", libver=LIBVER, track_order=True)
     try:
@@ -191,6 +194,10 @@ def build_shard(out_dir: str | Path, config: DatasetConfig, shard: int, scenes: 
                 rejected.append({"index": s.index, "shard": shard, "step": int(e.step),
                                  "reason": e.reason})
                 traj = None
+            if traj is not None:
+                activity.append({"index": s.index, "substeps": s.substeps,
+                                 **{k: traj.strain[k] for k in ("activity", "unconverged",
+                                                                "residual")}})
             t1 = time.perf_counter()
             times.simulate += t1 - t0
             if traj is not None:
@@ -210,7 +217,7 @@ def build_shard(out_dir: str | Path, config: DatasetConfig, shard: int, scenes: 
         os.replace(tmp, final)
         record = {"name": final.name, "shard": shard, "first": first, "stop": stop,
                   "sha256": digest, "size": size, "scenes": accepted, "rejected": rejected,
-                  "config_sha256": config_sha256(config)}
+                  "strain_limit": activity, "config_sha256": config_sha256(config)}
         write_json_atomic(out_dir / sidecar_name(shard), record)
         times.write += time.perf_counter() - t0
         return record
@@ -256,12 +263,29 @@ def dataset_meta(config: DatasetConfig, records: Iterable[dict]) -> dict:
               | {"rejected": [q["index"] for q in r["rejected"]]} for r in recs]
     rejected = [q for r in recs for q in r["rejected"]]
     n_acc = sum(len(r["scenes"]) for r in recs)
+    per_scene = [q for r in recs for q in r.get("strain_limit", [])]
     return {"format_version": FORMAT_VERSION, "name": config.name, "seed": config.seed,
             "n_scenes": config.n_scenes, "scenes_per_shard": config.scenes_per_shard,
             "config": config.to_dict(), "config_sha256": config_sha256(config),
             "shards": shards, "rejected": rejected,
+            "strain_limit": strain_limit_summary(per_scene),
             "counts": {"scenes": config.n_scenes, "accepted": n_acc,
                        "rejected": len(rejected), "shards": len(shards)}}
+
+
+def strain_limit_summary(per_scene: list[dict]) -> dict:
+    """dataset.json's account of the strain limit: per scene its activity (fraction of
+    spring-substeps corrected), substeps that hit the sweep cap and residual strain, and the
+    median / largest activity over scenes and the substeps per step they ran at."""
+    per_scene = sorted(per_scene, key=lambda q: q["index"])
+    act = np.array([q["activity"] for q in per_scene], dtype=float)
+    sub = np.array([q["substeps"] for q in per_scene], dtype=float)
+    return {"activity_median": float(np.median(act)) if act.size else 0.0,
+            "activity_max": float(act.max()) if act.size else 0.0,
+            "scenes_unconverged": int(sum(q["unconverged"] > 0 for q in per_scene)),
+            "substeps_mean": float(sub.mean()) if sub.size else 0.0,
+            "substeps_max": int(sub.max()) if sub.size else 0,
+            "scenes": per_scene}
 
 
 def write_dummy_dataset(path: str | Path, scenes: list[Scene], scenes_per_shard: int = 2,

@@ -17,7 +17,7 @@ step by step for rollouts and for relabelling arbitrary states.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba as nb
 import numpy as np
@@ -30,7 +30,11 @@ _JIT = dict(cache=True, nogil=True, error_model="numpy")
 # indices into the packed parameter vector
 (K_STRUCT, K_SHEAR, K_BEND, KD, DAMP, GX, GY, GZ, MASS, H, WIND, WX, WY, WZ, WDRAG, GUST_A,
  GUST_F, HAND_A, HAND_F, HAX, HAY, HAZ, HANDLE, GROUND, GROUND_Z, SPHERE, SX, SY, SZ, SR,
- FRICTION, STRAIN, STRAIN_IT, DT, MAX_STRETCH, N_PARAMS) = range(36)
+ FRICTION, STRAIN, STRAIN_IT, DT, MAX_STRETCH, SUBSTEPS, STRAIN_TOL, DT_STEP, N_PARAMS) = range(39)
+
+#: strain-limit statistics a step reports: springs over the limit before the first sweep,
+#: sweeps made, substeps that hit the iteration cap, largest strain left after projection
+(ST_CORRECTED, ST_SWEEPS, ST_UNCONVERGED, ST_RESIDUAL, N_STRAIN_STATS) = range(5)
 
 OK, NONFINITE, OVERSTRETCHED = 0, 1, 2
 
@@ -63,7 +67,10 @@ def pack_params(scene: Scene) -> np.ndarray:
     p[SX:SZ + 1] = scene.sphere_center
     p[SR], p[FRICTION] = scene.sphere_radius, scene.friction
     p[STRAIN], p[STRAIN_IT] = scene.strain_limit, scene.strain_iterations
-    p[DT], p[MAX_STRETCH] = scene.dt, scene.max_stretch
+    p[STRAIN_TOL] = scene.strain_tolerance
+    # the integrator's step is the substep; SUBSTEPS of them make one scene step dt
+    p[DT], p[MAX_STRETCH], p[SUBSTEPS] = scene.dt_sub, scene.max_stretch, scene.substeps
+    p[DT_STEP] = scene.dt
     return p
 
 
@@ -288,43 +295,100 @@ def _pin_state(P, X0, pr, pc, t, X, V):
 
 
 @nb.njit(**_JIT)
-def _strain_limit(P, X, free, Xb):
-    """Provot (1995): shorten structural and shear springs stretched past (1 + tau) L."""
+def _strain_sweep(P, X, free, count_only):
+    """One Gauss-Seidel sweep of Provot's (1995) projection over structural and shear springs:
+    each spring longer than (1 + tau) L is shortened to it, the correction split between free
+    endpoints (all of it to the free one when the other is pinned). Returns the number of
+    springs that were over the limit and the largest strain l / L - 1 met in the sweep."""
     tau = P[STRAIN]
     h = P[H]
     R, C = X.shape[1], X.shape[2]
-    for _ in range(int(P[STRAIN_IT])):
-        for q in range(4):
-            dr = 0 if q == 0 else 1
-            dc = 1 if q == 0 else (0 if q == 1 else (1 if q == 2 else -1))
-            L = h if q < 2 else h * math.sqrt(2.0)
-            lmax = (1.0 + tau) * L
-            for r in range(R - dr):
-                for c in range(max(0, -dc), C - max(dc, 0)):
-                    r2, c2 = r + dr, c + dc
-                    dx = X[0, r2, c2] - X[0, r, c]
-                    dy = X[1, r2, c2] - X[1, r, c]
-                    dz = X[2, r2, c2] - X[2, r, c]
-                    l = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    if l <= lmax:
-                        continue
-                    fa, fb = free[r, c], free[r2, c2]
-                    if not (fa or fb):
-                        continue
-                    corr = (l - lmax) / l
-                    wa = 0.5 if (fa and fb) else (1.0 if fa else 0.0)
-                    wb = 1.0 - wa if fb else 0.0
-                    X[0, r, c] += wa * corr * dx
-                    X[1, r, c] += wa * corr * dy
-                    X[2, r, c] += wa * corr * dz
-                    X[0, r2, c2] -= wb * corr * dx
-                    X[1, r2, c2] -= wb * corr * dy
-                    X[2, r2, c2] -= wb * corr * dz
+    n_over = 0
+    worst = 0.0
+    for q in range(4):
+        dr = 0 if q == 0 else 1
+        dc = 1 if q == 0 else (0 if q == 1 else (1 if q == 2 else -1))
+        L = h if q < 2 else h * math.sqrt(2.0)
+        lmax = (1.0 + tau) * L
+        for r in range(R - dr):
+            for c in range(max(0, -dc), C - max(dc, 0)):
+                r2, c2 = r + dr, c + dc
+                dx = X[0, r2, c2] - X[0, r, c]
+                dy = X[1, r2, c2] - X[1, r, c]
+                dz = X[2, r2, c2] - X[2, r, c]
+                l = math.sqrt(dx * dx + dy * dy + dz * dz)
+                if l <= lmax:
+                    continue
+                fa, fb = free[r, c], free[r2, c2]
+                if not (fa or fb):
+                    continue
+                n_over += 1
+                worst = max(worst, l / L - 1.0)
+                if count_only:
+                    continue
+                corr = (l - lmax) / l
+                wa = 0.5 if (fa and fb) else (1.0 if fa else 0.0)
+                wb = 1.0 - wa if fb else 0.0
+                X[0, r, c] += wa * corr * dx
+                X[1, r, c] += wa * corr * dy
+                X[2, r, c] += wa * corr * dz
+                X[0, r2, c2] -= wb * corr * dx
+                X[1, r2, c2] -= wb * corr * dy
+                X[2, r2, c2] -= wb * corr * dz
+    return n_over, worst
+
+
+@nb.njit(**_JIT)
+def _strain_limit(P, X, free, stats):
+    """Provot's strain limit as a safety net that converges: sweep until no free spring is
+    longer than (1 + tau)(1 + tol) L, at most STRAIN_IT sweeps. Adds to `stats` the springs
+    over the limit at the start, the sweeps made, a substep that hit the cap, and the largest
+    strain left (measured by a counting pass after the last sweep)."""
+    tau = P[STRAIN]
+    tol = P[STRAIN_TOL]
+    cap = int(P[STRAIN_IT])
+    first, _ = _strain_sweep(P, X, free, True)
+    stats[ST_CORRECTED] += first
+    if first == 0:
+        return
+    sweeps = 0
+    left = 0.0
+    while sweeps < cap:
+        _strain_sweep(P, X, free, False)
+        sweeps += 1
+        n, left = _strain_sweep(P, X, free, True)
+        if n == 0 or left <= tau + tol * (1.0 + tau):
+            left = left if n > 0 else tau
+            break
+    stats[ST_SWEEPS] += sweeps
+    if left > tau + tol * (1.0 + tau):
+        stats[ST_UNCONVERGED] += 1
+    stats[ST_RESIDUAL] = max(stats[ST_RESIDUAL], left)
+
+
+@nb.njit(**_JIT)
+def _coulomb(V, r, c, nx, ny, nz, dvn, mu):
+    """Coulomb friction from the normal impulse: the contact cancelled `dvn` (m/s) of inward
+    normal velocity this substep, so friction removes at most `mu dvn` of the tangential
+    velocity (all of it when it is smaller: static friction). Per unit time that is
+    `mu |a_n|`, so the law does not depend on the step."""
+    vn = V[0, r, c] * nx + V[1, r, c] * ny + V[2, r, c] * nz
+    tx = V[0, r, c] - vn * nx
+    ty = V[1, r, c] - vn * ny
+    tz = V[2, r, c] - vn * nz
+    vt = math.sqrt(tx * tx + ty * ty + tz * tz)
+    if vt == 0.0:
+        return
+    f = 1.0 if mu * dvn >= vt else mu * dvn / vt
+    V[0, r, c] -= f * tx
+    V[1, r, c] -= f * ty
+    V[2, r, c] -= f * tz
 
 
 @nb.njit(**_JIT)
 def _collide(P, X, V, free):
-    """Project vertices out of the ground plane and the sphere; cancel inward velocity."""
+    """Project vertices out of the ground plane and the sphere, cancel inward normal velocity
+    and apply Coulomb friction with the normal impulse that cancelled it (`_coulomb`)."""
     R, C = X.shape[1], X.shape[2]
     mu = P[FRICTION]
     if P[GROUND] > 0.0:
@@ -334,9 +398,10 @@ def _collide(P, X, V, free):
                 if free[r, c] and X[2, r, c] < z0:
                     X[2, r, c] = z0
                     if V[2, r, c] < 0.0:
+                        dvn = -V[2, r, c]
                         V[2, r, c] = 0.0
-                    V[0, r, c] *= 1.0 - mu
-                    V[1, r, c] *= 1.0 - mu
+                        if mu > 0.0:
+                            _coulomb(V, r, c, 0.0, 0.0, 1.0, dvn, mu)
     if P[SPHERE] > 0.0:
         rad = P[SR]
         for r in range(R):
@@ -358,10 +423,8 @@ def _collide(P, X, V, free):
                     V[0, r, c] -= vn * nx
                     V[1, r, c] -= vn * ny
                     V[2, r, c] -= vn * nz
-                    vn = 0.0
-                for d, nd in ((0, nx), (1, ny), (2, nz)):
-                    tang = V[d, r, c] - vn * nd
-                    V[d, r, c] -= mu * tang
+                    if mu > 0.0:
+                        _coulomb(V, r, c, nx, ny, nz, -vn, mu)
 
 
 @nb.njit(**_FAST)
@@ -377,15 +440,16 @@ def _euler(X, V, A, dt, damp):
 
 
 @nb.njit(**_JIT)
-def _integrate(P, X, V, A, X0, pr, pc, free, t, Xb):
-    """Advance one step from a_pre in A (global damping applied here) to time t + dt."""
+def _integrate(P, X, V, A, X0, pr, pc, free, t, Xb, stats):
+    """Advance one substep (P[DT]) from a_pre in A (global damping applied here) to t + dt;
+    strain-limit statistics are added to `stats`."""
     _euler(X, V, A, P[DT], P[DAMP])
     R, C = X.shape[1], X.shape[2]
     dt = P[DT]
     _pin_state(P, X0, pr, pc, t + dt, X, V)
     if P[STRAIN] > 0.0:
         Xb[:] = X
-        _strain_limit(P, X, free, Xb)
+        _strain_limit(P, X, free, stats)
         inv_dt = 1.0 / dt
         for d in range(3):
             for r in range(R):
@@ -393,6 +457,25 @@ def _integrate(P, X, V, A, X0, pr, pc, free, t, Xb):
                     V[d, r, cc] += (X[d, r, cc] - Xb[d, r, cc]) * inv_dt
     if P[GROUND] > 0.0 or P[SPHERE] > 0.0:
         _collide(P, X, V, free)
+
+
+@nb.njit(**_JIT)
+def _advance(P, X, V, A, X0, pr, pc, free, t, Xb, S, Lb, stats):
+    """One scene step dt of the exact physics from time t: SUBSTEPS substeps, each a_pre of
+    the current state then `_integrate`. Returns the stability status of the last a_pre
+    evaluated and the largest stretch met (A holds the last substep's a_pre)."""
+    n_sub = int(P[SUBSTEPS])
+    dts = P[DT]
+    status = OK
+    smax = 0.0
+    for j in range(n_sub):
+        tj = t + j * dts
+        st, sn = _accel_pre(X, V, P, tj, A, S, Lb)
+        smax = max(smax, sn)
+        if st != OK:
+            return st, smax
+        _integrate(P, X, V, A, X0, pr, pc, free, tj, Xb, stats)
+    return status, smax
 
 
 @nb.njit(**_JIT)
@@ -406,42 +489,59 @@ def _all_finite(X, V):
 
 
 @nb.njit(**_JIT)
-def _run(P, X, V, X0, pr, pc, free, n_steps, save_every, OX, OV, OA):
-    """Whole-scene loop. Returns (status, step, stretch, largest stretch over every step) with
-    status OK/NONFINITE/OVERSTRETCHED."""
+def _run(P, X, V, X0, pr, pc, free, n_steps, save_every, OX, OV, OA, stats):
+    """Whole-scene loop. Returns (status, step, stretch, largest stretch over every substep)
+    with status OK/NONFINITE/OVERSTRETCHED; strain-limit statistics accumulate in `stats`.
+
+    Step n starts at time t = n dt; its substep j at t + j dt_sub (the times `_advance` and
+    rollouts use). The first substep's a_pre is the state's label, saved every `save_every`
+    steps; the later substeps evaluate a_pre at their own states.
+    """
     A = np.zeros_like(X)
     Xb = np.zeros_like(X)
     S = np.zeros_like(X)
     Lb = np.zeros(X.shape[1:])
-    dt = P[DT]
+    dts = P[DT]
+    dt = P[DT_STEP]
+    n_sub = int(P[SUBSTEPS])
     f = 0
     smax = 0.0
     for n in range(n_steps + 1):
-        t = n * dt
-        status, sn = _accel_pre(X, V, P, t, A, S, Lb)
-        smax = max(smax, sn)
-        # A non-finite position makes a structural spring length non-finite; a non-finite
-        # velocity reaches the positions one step later; the end state is checked in full.
-        if status == OK and n == n_steps and not _all_finite(X, V):
-            status = NONFINITE
-        if status != OK:
-            return status, n, _max_stretch(X, P[H]), smax
-        if n % save_every == 0:
-            OX[f] = X
-            OV[f] = V
-            OA[f] = A
-            f += 1
+        for j in range(n_sub):
+            t = n * dt + j * dts
+            status, sn = _accel_pre(X, V, P, t, A, S, Lb)
+            smax = max(smax, sn)
+            # A non-finite position makes a structural spring length non-finite; a
+            # non-finite velocity reaches the positions one step later; the end state is
+            # checked in full.
+            if j == 0 and status == OK and n == n_steps and not _all_finite(X, V):
+                status = NONFINITE
+            if status != OK:
+                return status, n, _max_stretch(X, P[H]), smax
+            if j == 0:
+                if n % save_every == 0:
+                    OX[f] = X
+                    OV[f] = V
+                    OA[f] = A
+                    f += 1
+                if n == n_steps:
+                    break
+            _integrate(P, X, V, A, X0, pr, pc, free, t, Xb, stats)
         if n == n_steps:
             break
-        _integrate(P, X, V, A, X0, pr, pc, free, t, Xb)
     return OK, n_steps, 0.0, smax
 
 
 # ---------------------------------------------------------------------------- public API
 def to_soa(a: np.ndarray, rows: int, cols: int) -> np.ndarray:
-    """`(V, 3)` -> contiguous float64 `(3, rows, cols)`."""
-    return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(rows, cols, 3)
-                                .transpose(2, 0, 1))
+    """`(V, 3)` -> a new contiguous float64 `(3, rows, cols)`.
+
+    Always a copy: an `(V, 3)` state that `from_soa` returned is a view whose transpose is
+    already contiguous, and without the copy `Physics.step` would integrate the caller's
+    previous state in place (a rollout keeping the states it visited saw them all change).
+    """
+    return np.array(np.asarray(a, dtype=np.float64).reshape(rows, cols, 3).transpose(2, 0, 1),
+                    order="C", copy=True)
 
 
 def from_soa(a: np.ndarray) -> np.ndarray:
@@ -464,10 +564,34 @@ class Trajectory:
     rest: np.ndarray
     pinned: np.ndarray
     max_stretch: float = float("nan")
+    #: the strain limit's work over the run (`strain_record`); empty if not recorded
+    strain: dict = field(default_factory=dict)
 
     @property
     def times(self) -> np.ndarray:
         return np.arange(self.x.shape[0]) * self.scene.save_every * self.scene.dt
+
+
+def n_limited_springs(rows: int, cols: int) -> int:
+    """Structural and shear springs of a grid: the ones the strain limit acts on."""
+    return rows * (cols - 1) + (rows - 1) * cols + 2 * (rows - 1) * (cols - 1)
+
+
+def strain_record(scene: Scene, stats: np.ndarray, substeps_run: int) -> dict:
+    """The strain limit's activity as shards and dataset.json record it.
+
+    `activity`: fraction of spring-substeps the projection corrected (springs over the limit
+    before its first sweep, over structural and shear springs and every substep run);
+    `sweeps_mean`: sweeps per substep in which it acted; `unconverged`: substeps that hit the
+    sweep cap; `residual`: largest strain l/L - 1 left after a projection (0 if it never
+    acted).
+    """
+    acted = float(stats[ST_CORRECTED])
+    total = float(n_limited_springs(scene.rows, scene.cols)) * max(substeps_run, 1)
+    return {"activity": acted / total if scene.strain_limit > 0 else 0.0,
+            "corrected": int(acted), "sweeps": int(stats[ST_SWEEPS]),
+            "unconverged": int(stats[ST_UNCONVERGED]), "residual": float(stats[ST_RESIDUAL]),
+            "substeps_run": int(substeps_run)}
 
 
 class Physics:
@@ -477,8 +601,11 @@ class Physics:
     rollout can mix learned and physical accelerations step by step.
     """
 
-    def __init__(self, scene: Scene):
-        scene.validate()
+    def __init__(self, scene: Scene, validate: bool = True):
+        """`validate=False` steps a scene `Scene.validate` would refuse: only for probing
+        where the explicit integrator fails (the larger-dt physics baselines)."""
+        if validate:
+            scene.validate()
         self.scene = scene
         self.P = pack_params(scene)
         R, C = scene.rows, scene.cols
@@ -491,6 +618,8 @@ class Physics:
         self._Xb = np.zeros((3, R, C))
         self._S = np.zeros((3, R, C))
         self._Lb = np.zeros((R, C))
+        #: the strain limit's statistics over every substep this object has taken
+        self.strain_stats = np.zeros(N_STRAIN_STATS)
 
     def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions and velocities `(V, 3)` at t = 0 (pins at their script)."""
@@ -513,12 +642,31 @@ class Physics:
 
     def step(self, x: np.ndarray, v: np.ndarray, a_pre: np.ndarray, t: float
              ) -> tuple[np.ndarray, np.ndarray]:
-        """One integrator step from state (x, v) at time t with the given a_pre."""
+        """One integrator substep (`scene.dt_sub`) from state (x, v) at time t with the given
+        a_pre; a scene step `dt` is `scene.substeps` of them, each with the a_pre of its own
+        state (what `advance` does with the exact physics)."""
         R, C = self.scene.rows, self.scene.cols
         X, V = to_soa(x, R, C), to_soa(v, R, C)
         A = to_soa(a_pre, R, C)
-        _integrate(self.P, X, V, A, self.X0, self.pr, self.pc, self.free2d, float(t), self._Xb)
+        _integrate(self.P, X, V, A, self.X0, self.pr, self.pc, self.free2d, float(t), self._Xb,
+                   self.strain_stats)
         return from_soa(X), from_soa(V)
+
+    def advance(self, x: np.ndarray, v: np.ndarray, t: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """One scene step `dt` of the exact physics from time t (all substeps, compiled):
+        bit-identical to `substeps` calls of `step(x, v, accel_pre(x, v, t_j), t_j)`."""
+        R, C = self.scene.rows, self.scene.cols
+        X, V = to_soa(x, R, C), to_soa(v, R, C)
+        _advance(self.P, X, V, self._A, self.X0, self.pr, self.pc, self.free2d, float(t),
+                 self._Xb, self._S, self._Lb, self.strain_stats)
+        return from_soa(X), from_soa(V)
+
+    def substep_times(self, t: float) -> list[float]:
+        """Start times of the substeps of the scene step that starts at t (as `_advance`
+        computes them, so learned steppers visit the same times)."""
+        dts = self.P[DT]
+        return [t + j * dts for j in range(self.scene.substeps)]
 
 
 def simulate(scene: Scene, x0: np.ndarray | None = None, v0: np.ndarray | None = None
@@ -538,8 +686,9 @@ def simulate(scene: Scene, x0: np.ndarray | None = None, v0: np.ndarray | None =
     OX = np.empty((nf, 3, R, C))
     OV = np.empty((nf, 3, R, C))
     OA = np.empty((nf, 3, R, C))
+    stats = np.zeros(N_STRAIN_STATS)
     status, step, smax, s_all = _run(ph.P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d,
-                                     scene.n_steps, scene.save_every, OX, OV, OA)
+                                     scene.n_steps, scene.save_every, OX, OV, OA, stats)
     if status == NONFINITE:
         raise SolverError(scene.index, int(step), "non-finite position or velocity")
     if status == OVERSTRETCHED:
@@ -547,7 +696,8 @@ def simulate(scene: Scene, x0: np.ndarray | None = None, v0: np.ndarray | None =
                           f"a spring stretched to {smax:.3g}x its rest length "
                           f"(bound max_stretch={scene.max_stretch})")
     return Trajectory(scene, from_soa(OX), from_soa(OV), from_soa(OA),
-                      cloth.rest_positions(scene), ph.pinned, float(s_all))
+                      cloth.rest_positions(scene), ph.pinned, float(s_all),
+                      strain_record(scene, stats, scene.n_steps * scene.substeps))
 
 
 def steps_per_call_kernel(scene: Scene, n_steps: int) -> float:
@@ -561,7 +711,7 @@ def steps_per_call_kernel(scene: Scene, n_steps: int) -> float:
     O = np.empty((1, 3, R, C))
     t0 = time.perf_counter()
     status, step, _, _ = _run(ph.P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d, n_steps,
-                              n_steps + 1, O, O, O)
+                              n_steps + 1, O, O, O, np.zeros(N_STRAIN_STATS))
     elapsed = time.perf_counter() - t0
     if status != OK:
         raise SolverError(scene.index, int(step), "unstable during benchmark")

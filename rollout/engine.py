@@ -18,11 +18,23 @@ as the model reproduces the ground truth bit for bit. Every step is checked agai
 stability rules; the rollout stops at the first failing state, which is never recorded if it
 is non-finite.
 
+Substeps: a scene whose material needs them (`Scene.substeps`) steps every `dt` in substeps
+of `dt_sub`, and the rollout does what the solver does: an `a_pre` / `a_post` model predicts at
+every substep from that substep's state and time (the target is the instantaneous
+acceleration, like the label), and `Physics.step` integrates one substep. A `dv_K` model
+predicts once every K steps (K `dt`, i.e. K x substeps substeps) and its rate dv / (K dt)
+drives every substep in between. Metrics, frames and `stable_steps` count steps of `dt`.
+
 Cost: CPU time (`time.process_time`) of the model's part of the loop only (prediction,
 conversion, boundary physics, integration), excluding the ground-truth stepping and the
-checks, so `cost` is what the model would cost in a simulator. Kernels are compiled before
-the clock starts (`_warm_up`), so the first rollout of a process is not charged
-for numba's compilation.
+checks, so `cost` is what the model would cost in a simulator. The model advances in chunks
+of `CHUNK` steps between two clock readings, keeping a reference to every state it visits
+(each step returns new arrays, so this costs no copy); the truth is then stepped and every
+state checked outside the clock. The stopwatch and the floating-point error state are set
+once per chunk, not once per step: on a 10x10 cloth per-step clock reads and `np.errstate`
+blocks charged the physics 103-116 us a step for 72 us of work. Kernels are compiled before
+the clock starts (`_warm_up`), so the first rollout of a process is not charged for numba's
+compilation.
 """
 
 from __future__ import annotations
@@ -67,6 +79,9 @@ class RolloutResult:
     boundary_layers: int
     exact_start: bool
     pinned: np.ndarray = field(repr=False, default=None)
+    #: steps the clock covered: the model runs in chunks, so it may have stepped past the
+    #: first failing state (`steps_done`) inside the last chunk; cost divides by these
+    timed_steps: int = 0
 
     def rel_rmse_at(self, n: int) -> float | None:
         """rel_rmse of the state after n steps, None if the rollout stopped before it."""
@@ -78,7 +93,8 @@ class RolloutResult:
 
     @property
     def cost(self) -> float:
-        return metrics.cost_per_sim_second(self.cpu_seconds, self.steps_done, self.dt)
+        return metrics.cost_per_sim_second(self.cpu_seconds, self.timed_steps or
+                                           self.steps_done, self.dt)
 
     def errors(self) -> np.ndarray:
         """Per-vertex distance to the ground truth of every written frame `(T, V)`."""
@@ -149,18 +165,24 @@ def _warm_up(model: RolloutModel, phys: Physics, scene, pinned: np.ndarray, x: n
     per-rollout state of the timed binding (counters, buffers) is untouched.
     """
     with np.errstate(all="ignore"):
-        a = phys.accel_pre(x, v, t)
-        x1, v1 = phys.step(x.copy(), v.copy(), a, t)
-        phys.max_stretch(x1)
+        warm = Physics(scene)  # its own strain-limit counters
+        a = warm.accel_pre(x, v, t)
+        x1, v1 = warm.step(x.copy(), v.copy(), a, t)
+        warm.advance(x.copy(), v.copy(), t)
+        warm.max_stretch(x1)
         predict = model.bind(scene, pinned)
         predict(x.copy(), v.copy(), t)  # the start state's layout
         predict(x1, v1, t)  # and the layout of every stepped state (the solver's views)
 
 
+#: steps the model advances between two clock readings (and between two rounds of checks)
+CHUNK = 64
+
+
 def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int = 1000, *,
             every: int = 10, boundary_layers: int = 0, exact_start: bool = True,
             keep_frames: bool = True) -> RolloutResult:
-    """Roll `model` out on one scene for `n_steps` solver steps from `start_frame`.
+    """Roll `model` out on one scene for `n_steps` steps of `dt` from `start_frame`.
 
     `scene_data` is a `factory.shards.SceneData` (any object with `index`, `scene`, `x`, `v`,
     `pinned`). Frames are kept every `every` steps (0: only the start and the end) plus the
@@ -197,6 +219,7 @@ def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int 
     kind, K = model.target, max(1, int(model.k_steps))
     if kind not in ("a_pre", "a_post", "dv"):
         raise ValueError(f"model {model.name}: unknown target kind {kind!r}")
+    sub_offsets = [j * scene.dt_sub for j in range(scene.substeps)]
 
     rmse = np.full(n_steps, np.nan)
     stretch = np.full(n_steps, np.nan)
@@ -205,53 +228,67 @@ def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int 
         frames.append((0, x.copy(), v.copy(), xt.copy(), vt.copy()))
     shard_diff = 0.0
     cpu = 0.0
+    timed = 0
     evals = 0
     n = 0
     stop: str | None = None
-    a = np.empty_like(x)
-    rate = np.empty_like(x)
+    rate = np.zeros_like(x)
     while n < n_steps and stop is None:
-        c0 = time.process_time()
-        t = (s0 + n) * dt
+        m = min(CHUNK, n_steps - n)
+        visited = []
+        # ---- the model's work: m steps between two clock readings
         with np.errstate(all="ignore"):
-            y = predict(x, v, t)
-        evals += 1
-        if kind == "dv":
-            np.multiply(y, 1.0 / (K * dt), out=rate)  # a_post over the super-step
-        elif kind == "a_post":
-            rate[:] = y
-        cpu += time.process_time() - c0
-        for _ in range(min(K, n_steps - n)):
             c0 = time.process_time()
-            t = (s0 + n) * dt
-            with np.errstate(all="ignore"):
-                if kind == "a_pre":
-                    a[:] = y
-                else:  # add back the damping the solver is about to subtract
-                    np.multiply(v, c, out=a)
-                    a += rate
-                if use_ring:
-                    a[ring] = phys.accel_pre(x, v, t)[ring]
-                x, v = phys.step(x, v, a, t)
+            for q in range(n, n + m):
+                t = (s0 + q) * dt
+                if kind == "dv" and q % K == 0:  # a super-step: dv over K steps -> a_post
+                    rate = predict(x, v, t) * (1.0 / (K * dt))
+                    evals += 1
+                for off in sub_offsets:
+                    tj = t + off
+                    if kind == "a_pre":
+                        a = predict(x, v, tj)
+                        evals += 1
+                    else:  # add back the damping the solver is about to subtract
+                        if kind == "a_post":
+                            rate = predict(x, v, tj)
+                            evals += 1
+                        a = v * c + rate
+                    if use_ring:
+                        a = np.array(a, dtype=np.float64)
+                        a[ring] = phys.accel_pre(x, v, tj)[ring]
+                    x, v = phys.step(x, v, a, tj)
+                visited.append((x, v))
             cpu += time.process_time() - c0
-            # ---- ground truth and checks (not part of the model's cost)
-            xt, vt = truth.step(xt, vt, truth.accel_pre(xt, vt, t), t)
-            n += 1
-            step_abs = s0 + n
+        timed += m
+        # ---- the ground truth beside it and the checks (outside the model's cost)
+        fin = np.empty(m, dtype=bool)
+        truths = []
+        for i, (xq, vq) in enumerate(visited):
+            q = n + i
+            xt, vt = truth.advance(xt, vt, (s0 + q) * dt)
+            truths.append((xt, vt))
+            step_abs = s0 + q + 1
             if step_abs % scene.save_every == 0 and step_abs // scene.save_every < n_stored:
                 sx = np.asarray(scene_data.x[step_abs // scene.save_every], dtype=np.float64)
                 shard_diff = max(shard_diff, float(np.abs(sx - xt).max()) / width)
-            finite = bool(np.isfinite(x).all() and np.isfinite(v).all())
-            st = phys.max_stretch(x) if finite else np.nan
-            r = metrics.rel_rmse(x, xt, free, width) if finite else np.nan
-            rmse[n - 1], stretch[n - 1] = r, st
-            stop = metrics.failure(finite, st, r, bound)
-            if stop is not None:
-                if stop != "nonfinite" and keep_frames:  # show the failing (finite) state
-                    frames.append((n, x.copy(), v.copy(), xt.copy(), vt.copy()))
-                break
-            if keep_frames and ((every and n % every == 0) or n == n_steps):
-                frames.append((n, x.copy(), v.copy(), xt.copy(), vt.copy()))
+            fin[i] = bool(np.isfinite(xq).all() and np.isfinite(vq).all())
+            stretch[q] = phys.max_stretch(xq) if fin[i] else np.nan
+            rmse[q] = metrics.rel_rmse(xq, xt, free, width) if fin[i] else np.nan
+            if not fin[i]:
+                break  # nothing after a non-finite state is worth checking
+        k, stop = metrics.stable_steps(fin[:i + 1], stretch[n:n + i + 1], rmse[n:n + i + 1],
+                                       bound)
+        if keep_frames:
+            for j in range(k):
+                nd = n + j + 1
+                if (every and nd % every == 0) or nd == n_steps:
+                    frames.append((nd, visited[j][0].copy(), visited[j][1].copy(),
+                                   truths[j][0].copy(), truths[j][1].copy()))
+            if stop is not None and stop != "nonfinite":  # show the failing (finite) state
+                frames.append((n + k + 1, visited[k][0].copy(), visited[k][1].copy(),
+                               truths[k][0].copy(), truths[k][1].copy()))
+        n += k + 1 if stop is not None else m
     stable = n - 1 if stop is not None else n
     if not keep_frames:  # still report start and last stable state in the arrays
         frames = []
@@ -267,4 +304,5 @@ def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int 
         steps=steps, times=(s0 + steps) * dt, x=stack(1), v=stack(2), x_true=stack(3),
         v_true=stack(4), rmse=rmse[:n], stretch=stretch[:n], gt_max_stretch=bound_gt,
         stretch_bound=bound, truth_shard_diff=shard_diff, cpu_seconds=cpu, model_evals=evals,
-        dt=dt, boundary_layers=boundary_layers, exact_start=exact_start, pinned=pinned)
+        dt=dt, boundary_layers=boundary_layers, exact_start=exact_start, pinned=pinned,
+        timed_steps=timed)

@@ -11,7 +11,6 @@ from factory import cloth
 from factory.config import (
     ConfigError,
     DatasetConfig,
-    k_stable_max,
     load_config,
     sample_scene,
     weight_strain_of,
@@ -70,7 +69,8 @@ def test_sampled_scenes_are_valid_and_inside_the_ranges(train):
     for i in range(300):
         s = sample_scene(train, train.seed, i)
         s.validate()
-        assert s.dt <= s.dt_limit()
+        assert s.dt_sub <= s.dt_limit()
+        assert 1 <= s.substeps <= train.time.max_substeps
         assert train.grid.rows.lo <= s.rows <= train.grid.rows.hi
         assert train.grid.cols.lo <= s.cols <= train.grid.cols.hi
         assert s.seed == train.seed and s.index == i
@@ -90,15 +90,14 @@ def test_sampled_scenes_are_valid_and_inside_the_ranges(train):
         if s.pin == "handle":
             assert s.handle_amplitude > 0 and s.handle_frequency > 0
             assert abs(np.linalg.norm(s.handle_axis) - 1) < 1e-12
-        # stiffness from the target weight strain, or the stable cap
+        # the stiffness gives the drawn weight strain on every scene: never lowered to fit dt
         ws = weight_strain_of(s)
-        cap = train.material.stability_margin * k_stable_max(
-            s.mass, s.dt, s.k_shear / s.k_struct, s.k_bend / s.k_struct)
-        if s.k_struct < cap * (1 - 1e-9):
-            assert train.material.weight_strain.lo - 1e-12 <= ws <= \
-                train.material.weight_strain.hi + 1e-12
-        else:
-            assert ws > train.material.weight_strain.lo and s.strain_limit > 0
+        assert train.material.weight_strain.lo - 1e-12 <= ws <= \
+            train.material.weight_strain.hi + 1e-12
+        # and the substeps are the fewest that make it stable (with the margin)
+        if s.substeps > 1:
+            fewer = s.replace(substeps=s.substeps - 1, spring_damping=0.0)
+            assert fewer.dt_sub > train.material.stability_margin * fewer.dt_limit()
     assert seen_pins == {"two_corners", "one_corner", "top_edge", "handle", "none"}
     assert seen_wind == {"off", "constant", "gusty"}
     assert seen_orient == {"horizontal", "vertical", "tilted"}
@@ -117,9 +116,33 @@ def test_hanging_cloth_stretches_a_few_percent_as_targeted(pin):
         "sphere": {"probability": 0.0}, "ground": {"probability": 0.0},
         "time": {"n_steps": 3000, "save_every": 3000}})
     s = sample_scene(cfg, 0, 0)
-    assert abs(weight_strain_of(s) - 0.03) < 1e-12  # below the stability cap
+    assert abs(weight_strain_of(s) - 0.03) < 1e-12
     strain = Physics(s).max_stretch(simulate(s).x[-1]) - 1
     assert 0.015 < strain < 0.06, strain
+
+
+def test_a_large_cloth_from_one_corner_keeps_its_drawn_stiffness_with_substeps():
+    """The case the old sampler softened (its k_struct was lowered to the stability cap at
+    dt and the strain limit did the work): a 30x30 cloth hanging from one corner. Its drawn
+    stiffness is kept and stepped in substeps; the settled corner springs strain about the
+    drawn target (the sampler's model is 0.76-1.36x for corners) and the strain limit, left
+    on as in the datasets, never acts."""
+    cfg = load_config({
+        "name": "t", "n_scenes": 1, "grid": {"rows": 30, "cols": 30, "spacing": 0.02},
+        "material": {"weight_strain": 0.02, "damping": 8.0, "spring_damping": 0.0,
+                     "density": 0.2},
+        "pin": {"modes": ["one_corner"]}, "wind": {"modes": ["off"]},
+        "orientation": {"modes": ["vertical"], "perturbation": 0.0},
+        "sphere": {"probability": 0.0}, "ground": {"probability": 0.0},
+        "time": {"n_steps": 1500, "save_every": 1500}})
+    s = sample_scene(cfg, 0, 0)
+    assert abs(weight_strain_of(s) - 0.02) < 1e-12
+    assert s.substeps > 1  # at dt alone this stiffness is beyond the explicit limit
+    assert s.replace(substeps=1).dt_sub > s.replace(substeps=1).dt_limit()
+    tr = simulate(s)
+    strain = tr.max_stretch - 1
+    assert 0.01 < strain < 0.04, strain
+    assert tr.strain["activity"] == 0.0 and tr.strain["corrected"] == 0
 
 
 def _err(d: dict) -> str:
@@ -144,7 +167,7 @@ def _err(d: dict) -> str:
     ({"grid": {"spacing": 0.0}}, "grid.spacing"),
     ({"grid": {"spacing": [0.01, 0.02, 0.03]}}, "grid.spacing"),
     ({"material": {"weight_strain": [0.0, 0.05]}}, "material.weight_strain"),
-    ({"material": {"damping": [0.5, 5000.0]}}, "material.damping"),
+    ({"material": {"damping": [0.5, 1e6]}}, "material.damping"),
     ({"material": {"max_stretch": 1.05, "strain_limit": 0.1}}, "material.max_stretch"),
     ({"pin": {"modes": ["two_corners", "three_corners"]}}, "pin.modes"),
     ({"pin": {"modes": {"none": -1}}}, "pin.modes.none"),

@@ -26,6 +26,12 @@ BUSY = Scene(rows=8, cols=10, n_steps=300, save_every=10, index=4, pin="handle",
              wind_velocity=(0.5, 1.0, 0.0), wind_drag=0.002, gust_amplitude=0.5,
              gust_frequency=3.0, strain_limit=0.1, ground=True, ground_height=-0.19,
              spring_damping=0.001, k_struct=800.0)
+#: a material stiff enough that the solver substeps it (three substeps of dt / 3 each)
+STIFF = Scene(rows=8, cols=9, n_steps=300, save_every=10, index=5, pin="handle",
+              handle_amplitude=0.02, handle_frequency=2.0, wind="gusty",
+              wind_velocity=(0.5, 1.0, 0.0), wind_drag=0.002, gust_amplitude=0.5,
+              gust_frequency=3.0, strain_limit=0.1, k_struct=15000.0, k_shear=3000.0,
+              k_bend=300.0, substeps=3)
 
 
 def scene_data(scene: Scene) -> SceneData:
@@ -36,7 +42,7 @@ def scene_data(scene: Scene) -> SceneData:
                      rest=tr.rest, pinned=tr.pinned)
 
 
-@pytest.fixture(scope="module", params=[STILL, BUSY], ids=["still", "busy"])
+@pytest.fixture(scope="module", params=[STILL, BUSY, STIFF], ids=["still", "busy", "stiff"])
 def sd(request):
     return scene_data(request.param)
 
@@ -126,6 +132,112 @@ def test_super_step_model_advances_k_steps_per_evaluation():
     np.testing.assert_allclose(res.v[1], res.v_true[1], rtol=0, atol=1e-12)
     # positions integrate the constant rate: close to, not equal to, the truth
     assert 0 < res.rmse[K - 1] < 1e-3
+
+
+def test_stiff_scene_needs_its_substeps():
+    """STIFF is beyond the explicit limit at one step per dt: it only exists with substeps."""
+    assert STIFF.replace(substeps=1).dt_sub > STIFF.dt_limit() >= STIFF.dt_sub
+
+
+class _Zero(RolloutModel):
+    """A deliberately wrong model: no force at all (free fall with damping)."""
+
+    name = "zero"
+
+    def bind(self, scene, pinned):
+        V = scene.n_vertices
+        return lambda x, v, t: np.zeros((V, 3))
+
+
+def test_boundary_layers_take_the_physics_with_a_wrong_interior():
+    """The hybrid boundary, tested where it matters: with a wrong model (no force), layers
+    covering the whole cloth give back the physics bit for bit (every free vertex takes the
+    physics' a_pre at the mixed state), and one layer equals stepping by hand with the
+    physics' a_pre on the ring and the model's inside, coupled through the one state, on a
+    substepped scene. Dropping the line that applies the boundary's a_pre fails both."""
+    from factory.cloth import ring_distance
+
+    sd = scene_data(STIFF)
+    sc = sd.scene
+    whole = rollout(_Zero(), sd, n_steps=120, every=40, boundary_layers=max(sc.rows, sc.cols))
+    assert whole.stop_reason is None
+    np.testing.assert_array_equal(whole.x, whole.x_true)
+    one = rollout(_Zero(), sd, n_steps=120, every=40, boundary_layers=1)
+    ring = (ring_distance(sc.rows, sc.cols) < 1) & ~sd.pinned
+    ph = Physics(sc)
+    x, v = ph.initial_state()
+    for n in range(120):
+        for tj in ph.substep_times(n * sc.dt):
+            a = np.zeros_like(x)
+            a[ring] = ph.accel_pre(x, v, tj)[ring]
+            x, v = ph.step(x, v, a, tj)
+    np.testing.assert_array_equal(one.x[-1], x)
+    assert one.rmse[-1] > 1e-3  # and the wrong interior really is wrong
+
+
+class _Kick(RolloutModel):
+    """The physics, until `at` steps have passed; then a push: `what` = "stretch" flings one
+    vertex away, "drift" accelerates the whole cloth (no spring stretches, rel_rmse grows)."""
+
+    name = "kick"
+
+    def __init__(self, at, what):
+        self.at, self.what = at, what
+
+    def bind(self, scene, pinned):
+        ph = Physics(scene)
+
+        def predict(x, v, t):
+            a = ph.accel_pre(x, v, t)
+            if t >= self.at * scene.dt - 1e-12:
+                if self.what == "stretch":
+                    a[scene.n_vertices // 2] += 1e7
+                else:
+                    a += 400.0
+            return a
+
+        return predict
+
+
+@pytest.mark.parametrize("make,reason,stable", [
+    (lambda: _Kick(70, "stretch"), "stretch", 70),
+    (lambda: _Kick(130, "drift"), "rel_rmse", None),
+    (lambda: _NaN(after=90), "nonfinite", 90)], ids=["stretch", "rel_rmse", "nonfinite"])
+def test_engine_counts_stable_steps_with_the_metrics_definition(make, reason, stable):
+    """The engine's stable_steps and stop_reason are `metrics.stable_steps` of its own
+    per-step records (one implementation), and land where the failure was put: the step
+    after the kick overstretches, so 70 steps were stable; the drift leaves the rel_rmse
+    bound some steps after 130; NaN from the 91st prediction."""
+    sd = scene_data(STILL)
+    res = rollout(make(), sd, n_steps=300, every=10)
+    assert res.stop_reason == reason
+    if stable is not None:
+        assert res.stable_steps == stable
+    else:
+        assert 130 < res.stable_steps < 300
+    fin = np.isfinite(res.rmse)
+    assert metrics.stable_steps(fin, res.stretch, res.rmse, res.stretch_bound) == (
+        res.stable_steps, res.stop_reason)
+
+
+def test_cost_reads_the_clock_once_per_chunk_not_per_step(monkeypatch):
+    """The model's cost is its work, not the stopwatch's: process_time is read twice per
+    chunk of engine.CHUNK steps (a per-step stopwatch and errstate block charged the physics
+    103-116 us a step for 72 us of work on a 10x10 cloth)."""
+    from rollout import engine
+
+    calls = [0]
+    real = engine.time.process_time
+
+    def counting():
+        calls[0] += 1
+        return real()
+
+    sd = scene_data(STILL)
+    monkeypatch.setattr(engine.time, "process_time", counting)
+    res = rollout(PhysicsModel(), sd, n_steps=300, every=0, keep_frames=False)
+    assert res.stable_steps == 300 and res.timed_steps == 300
+    assert calls[0] == 2 * -(-300 // engine.CHUNK)
 
 
 # ------------------------------------------------------------------ metrics definitions
