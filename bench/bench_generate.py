@@ -7,6 +7,11 @@ Rank 0 first generates the dataset alone (a one-rank sub-communicator; the other
 in a sleeping non-blocking barrier, so they take no CPU), then all ranks generate it again.
 Prints scenes/s for both, the speedup (target >= 1.8x on 2 cores), the fraction of busy time
 spent writing HDF5 (target < 15%), and checks that both runs wrote byte-identical shards.
+
+Then the cost of the realistic material (`--material-scenes`, default 16, on rank 0 alone):
+the same scenes simulated with the drawn stiffness in substeps (what the factory does) and
+with the previous sampler's material (stiffness lowered to 0.9x the explicit cap at dt, one
+step per dt, 4 strain-limit sweeps), side by side in one process, CPU seconds each.
 """
 
 from __future__ import annotations
@@ -39,7 +44,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ranks", type=int, default=2, help="ranks when re-launching (default 2)")
     p.add_argument("--out", default=None, help="keep the datasets here (default: a temp dir)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument("--material-scenes", type=int, default=16,
+                   help="scenes for the realistic-material cost comparison (0 = skip)")
     return p
+
+
+def legacy_material(scene):
+    """The scene as the previous sampler made it: k_struct lowered to 0.9x the stable cap at
+    dt (the Provot limit held the rest), one solver step per dt, 4 strain-limit sweeps."""
+    from factory.scene import STABILITY_SAFETY
+
+    r, rb = scene.k_shear / scene.k_struct, scene.k_bend / scene.k_struct
+    cap = 0.9 * scene.mass * (2 * STABILITY_SAFETY / scene.dt) ** 2 / (4 * (1 + r + rb))
+    k = min(scene.k_struct, cap)
+    return scene.replace(k_struct=k, k_shear=r * k, k_bend=rb * k, substeps=1,
+                         strain_iterations=4)
+
+
+def material_cost(scenes) -> dict:
+    """CPU seconds to simulate `scenes` with their own (substepped) material and with the
+    legacy one, in this process, plus substeps and strain-limit activity of each."""
+    import numpy as np
+
+    from factory import solver
+
+    def run(sc):
+        ph = solver.Physics(sc, validate=False)
+        R, C = sc.rows, sc.cols
+        x0, v0 = ph.initial_state()
+        X, V = solver.to_soa(x0, R, C), solver.to_soa(v0, R, C)
+        nf = sc.n_frames
+        O = [np.empty((nf, 3, R, C)) for _ in range(3)]
+        st = np.zeros(solver.N_STRAIN_STATS)
+        t0 = time.process_time()
+        solver._run(ph.P, X, V, ph.X0, ph.pr, ph.pc, ph.free2d, sc.n_steps, sc.save_every,
+                    *O, st)
+        return time.process_time() - t0, solver.strain_record(sc, st, sc.n_steps *
+                                                              sc.substeps)["activity"]
+
+    run(scenes[0].replace(n_steps=2, save_every=1))  # compile
+    run(legacy_material(scenes[0]).replace(n_steps=2, save_every=1))
+    new = [run(s) for s in scenes]
+    old = [run(legacy_material(s)) for s in scenes]
+    return {"scenes": len(scenes), "cpu_new": sum(t for t, _ in new),
+            "cpu_old": sum(t for t, _ in old),
+            "substeps_mean": float(np.mean([s.substeps for s in scenes])),
+            "vertex_weighted_substeps": float(
+                sum(s.substeps * s.n_vertices for s in scenes)
+                / sum(s.n_vertices for s in scenes)),
+            "activity_median_new": float(np.median([a for _, a in new])),
+            "activity_median_old": float(np.median([a for _, a in old]))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
                    f"write_fraction_{size}": many.write_fraction,
                    "identical_shards": same, "busy_per_rank": busy,
                    "balance_speedup": sum(busy) / max(busy)}
+            mc = None
+            if args.material_scenes:
+                mc = material_cost([sample_scene(cfg, cfg.seed, i)
+                                    for i in range(min(args.material_scenes, cfg.n_scenes))])
+                fig["material_cost"] = mc
             if args.json:
                 print(json.dumps(fig, sort_keys=True))
             else:
@@ -107,6 +166,15 @@ def main(argv: list[str] | None = None) -> int:
                       f"handout's balance allows {sum(busy) / max(busy):.2f}x")
                 print(f"  speedup {one.wall / many.wall:.2f}x on {size} ranks "
                       f"(target >= {0.9 * size:.1f}x); shards byte-identical: {same}")
+                if mc:
+                    print(f"  realistic material, {mc['scenes']} scenes on one core: "
+                          f"{mc['cpu_new']:.2f} s with the drawn stiffness in substeps "
+                          f"(mean {mc['substeps_mean']:.2f}, vertex-weighted "
+                          f"{mc['vertex_weighted_substeps']:.2f}), {mc['cpu_old']:.2f} s with "
+                          f"the previous sampler's softened material: "
+                          f"{mc['cpu_new'] / mc['cpu_old']:.2f}x the cost; strain-limit "
+                          f"activity median {mc['activity_median_new']:.2e} vs "
+                          f"{mc['activity_median_old']:.2e}")
             if not args.out:
                 shutil.rmtree(root, ignore_errors=True)
             if not same:

@@ -278,7 +278,8 @@ def make_rows(args, out: Path, ds) -> list[Row]:
         def build():
             d = out / f"model-spring{'' if material else '-blind'}"
             if not (d / "model.json").is_file():
-                train_spring(ds["train"], d, None, basis=SpringBasis(material=material))
+                train_spring(ds["train"], d, None, list(ds["train"].scene_indices),
+                             basis=SpringBasis(material=material))
             return d
         return build
 

@@ -8,9 +8,17 @@ any state), not by an approximate correction of the clean label.
 
 Which states: exactly the train-split (scene, frame, vertex) rows of the feature directory
 (read from its id columns), so the extra rows mirror the clean ones (`copies` noisy draws per
-state, optionally every `frame_stride`-th frame). Work is split by scene, round-robin over the
-sorted scene ids; each state's noise comes from default_rng([seed, scene, frame, copy]), so the
-rows produced do not depend on the rank count (only which rank holds them).
+state, optionally every `frame_stride`-th frame): with `--max-per-scene` subsampling, a frame
+contributes only the vertices that were sampled at that frame, not every vertex sampled at any
+frame. Rows of visited states that DAgger added (negative frame ids: not stored frames) are
+not perturbed again. Work is split by scene, round-robin over the sorted scene ids; each
+state's noise comes from default_rng([seed, scene, frame, copy]), so the rows produced do not
+depend on the rank count (only which rank holds them).
+
+Substeps: labels are what the solver computes at the state. `a_pre` / `a_post` are
+instantaneous accelerations (a rollout evaluates them at every substep); `dv_K` is the velocity
+change over K steps of `dt`, each made of the scene's substeps (`Physics.advance`), exactly
+like the stored frames the features take it from.
 
 `pushforward_rows` does the same for the states a model reaches when it is rolled a few steps
 from the train states (unrolled / pushforward training, without backpropagating through the
@@ -24,28 +32,31 @@ import numpy as np
 from learn.features import parse_target
 
 
-def _train_states(feats, comm) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """scene -> (sorted frames, sorted vertices) of the train rows, identical on every rank."""
+def _train_states(feats, comm) -> dict[int, dict[int, np.ndarray]]:
+    """scene -> {frame -> sorted vertices} of the train rows (stored frames only), identical
+    on every rank: the exact (scene, frame, vertex) triples, not their product."""
     ids = feats.load_ids("train", comm=comm)
     scene, frame, vertex = (ids[k].astype(np.int64) for k in ("scene", "frame", "vertex"))
-    local = {}
-    for s in np.unique(scene):
-        m = scene == s
-        local[int(s)] = (np.unique(frame[m]), np.unique(vertex[m]))
-    parts = [local] if comm is None else comm.allgather(local)
-    merged: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for p in parts:
-        for s, (f, v) in p.items():
-            if s in merged:
-                f = np.union1d(merged[s][0], f)
-                v = np.union1d(merged[s][1], v)
-            merged[s] = (f, v)
-    return dict(sorted(merged.items()))
+    keep = frame >= 0  # DAgger's visited states carry -(step): no stored frame to perturb
+    scene, frame, vertex = scene[keep], frame[keep], vertex[keep]
+    order = np.lexsort((vertex, frame, scene))
+    trip = np.stack([scene[order], frame[order], vertex[order]], axis=1)
+    parts = [trip] if comm is None else comm.allgather(trip)
+    allt = np.unique(np.concatenate(parts), axis=0) if parts else np.zeros((0, 3), np.int64)
+    out: dict[int, dict[int, np.ndarray]] = {}
+    if len(allt) == 0:
+        return out
+    cut = np.nonzero(np.any(np.diff(allt[:, :2], axis=0) != 0, axis=1))[0] + 1
+    for blk in np.split(allt, cut):
+        s_, f_ = int(blk[0, 0]), int(blk[0, 1])
+        out.setdefault(s_, {})[f_] = blk[:, 2].copy()
+    return dict(sorted(out.items()))
 
 
 def _train_frames(dataset, feats, comm, frame_stride: int):
-    """This rank's share of the train states: (scene data, physics, free mask, train
-    vertices, frame, x, v, t) per stored frame (every `frame_stride`-th), states in float64.
+    """This rank's share of the train states: (scene data, physics, free mask, the train
+    vertices of that frame, frame, x, v, t) per stored frame (every `frame_stride`-th of the
+    scene's train frames), states in float64.
 
     Scenes are split round-robin by rank over the train scenes known on every rank, so the
     rows do not depend on which rank holds which feature rows.
@@ -65,12 +76,12 @@ def _train_frames(dataset, feats, comm, frame_stride: int):
     rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
     for s in list(states)[rank::size]:
         sd = dataset.read_scene(s)
-        scene, frames, verts = sd.scene, states[s][0][::int(frame_stride)], states[s][1]
+        scene = sd.scene
         ph = Physics(scene)
         free = ~np.asarray(sd.pinned, bool)
-        for f in frames:
+        for f in sorted(states[s])[::int(frame_stride)]:
             t = float(f) * scene.save_every * scene.dt
-            yield (sd, ph, free, verts, int(f), np.asarray(sd.x[f], np.float64),
+            yield (sd, ph, free, states[s][f], int(f), np.asarray(sd.x[f], np.float64),
                    np.asarray(sd.v[f], np.float64), t)
 
 
@@ -84,10 +95,8 @@ def exact_labels(physics, target: str, scene, x: np.ndarray, v: np.ndarray, t: f
     if tg.kind == "a_post":
         return a - scene.damping * v
     xs, vs = x, v
-    for k in range(tg.K):
-        if k:
-            a = physics.accel_pre(xs, vs, t + k * scene.dt)
-        xs, vs = physics.step(xs, vs, a, t + k * scene.dt)
+    for k in range(tg.K):  # K steps of dt, each the scene's substeps
+        xs, vs = physics.advance(xs, vs, t + k * scene.dt)
     return vs - v
 
 
@@ -126,10 +135,12 @@ def pushforward_rows(dataset, feats, model, steps: int, comm=None, frame_stride:
 
     The pushforward trick without gradients through the unroll: each train (scene, frame)
     state is stepped with the model's predicted a_pre on free vertices (pins follow their
-    script, the solver's integrator, damping and strain limit apply), and every visited state
-    1..steps becomes a row whose label is recomputed exactly by the physics, so the model learns
-    to correct the drift its own errors cause. Rollouts that go non-finite are dropped there.
-    Targets a_pre and a_post only (dv_K models step K solver steps at once).
+    script, the solver's integrator, damping and strain limit apply), as a rollout steps it:
+    the model predicts at every substep. Every visited state after 1..steps steps of dt
+    becomes a row (the vertices of that frame's train rows) whose label is recomputed
+    exactly by the physics, so the model learns to correct the drift its own errors cause.
+    Rollouts that go non-finite are dropped there. Targets a_pre and a_post only (dv_K
+    models step K steps at once).
     """
 
     tg = parse_target(feats.target)
@@ -143,12 +154,14 @@ def pushforward_rows(dataset, feats, model, steps: int, comm=None, frame_stride:
     Xs, Ys = [], []
     for sd, ph, free, verts, _, x, v, t in _train_frames(dataset, feats, comm, frame_stride):
         scene = sd.scene
-        for _ in range(int(steps)):
-            a = ph.accel_pre(x, v, t)  # pinned rows: unused by the integrator
-            pred = model.predict(fs.compute(x, v, scene, sd.pinned, t=t)[free])
-            a[free] = pred + (scene.damping * v[free] if tg.kind == "a_post" else 0.0)
-            x, v = ph.step(x, v, a, t)
-            t += scene.dt
+        t0 = t
+        for q in range(int(steps)):
+            for tj in ph.substep_times(t0 + q * scene.dt):
+                a = np.zeros_like(x)  # pinned rows: unused by the integrator
+                pred = model.predict(fs.compute(x, v, scene, sd.pinned, t=tj)[free])
+                a[free] = pred + (scene.damping * v[free] if tg.kind == "a_post" else 0.0)
+                x, v = ph.step(x, v, a, tj)
+            t = t0 + (q + 1) * scene.dt
             if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v))):
                 break
             Xs.append(np.asarray(fs.compute(x, v, scene, sd.pinned, t=t)[verts],

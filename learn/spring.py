@@ -342,9 +342,25 @@ class SpringLaw:
 
 def train_spring(dataset, out: str | Path | None, comm=None, scenes: list[int] | None = None,
                  basis: SpringBasis | None = None, frame_stride: int = 1,
-                 meta: dict | None = None) -> SpringLaw:
-    """Fit on a `factory.shards.Dataset`'s scenes (rank r takes every size-th scene); save."""
-    ids = list(dataset.scene_indices) if scenes is None else list(scenes)
+                 meta: dict | None = None, split_seed: int = 0) -> SpringLaw:
+    """Fit on a `factory.shards.Dataset`'s scenes (rank r takes every size-th scene); save.
+
+    `scenes=None` means the train split of the dataset (its config's split fractions, hashed
+    with `split_seed` as `swatch features --split-seed` does), never every scene: a law fitted
+    on test scenes would be evaluated on its own training data.
+    """
+    if scenes is None:
+        from learn.features import split_of
+
+        fr = dataset.config.split
+        fractions = {k: fr[k] for k in fr.keys()}
+        scenes = [i for i in dataset.scene_indices
+                  if split_of(int(i), fractions, split_seed) == "train"]
+        if not scenes:
+            raise ValueError(f"{dataset.path}: no scene falls in the train split "
+                             f"{fractions}; pass the scenes to fit on")
+        meta = {"splits_from": "dataset config", "split_seed": split_seed, **(meta or {})}
+    ids = list(scenes)
     rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
     mine = (dataset.read_scene(i) for i in ids[rank::size])
     law = SpringLaw(basis or SpringBasis()).fit_scenes(mine, comm, frame_stride)

@@ -122,6 +122,7 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
                    "frame_stride": int(pushforward_stride), "rows": [],
                    "labels": "recomputed by the physics at the states the model reaches"}
         epochs = int(pushforward_epochs or max(1, est.epochs // 2))
+        asked = est.get_params()  # what model.json records: the run asked for, not round r's
         for r in range(1, int(pushforward_rounds) + 1):
             Xp, Yp = pushforward_rows(dataset, feats, est, int(pushforward), comm,
                                       frame_stride=pushforward_stride)
@@ -135,6 +136,8 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
                     stats=feats.stats, init_from=est,
                     **{**fit_kw, "checkpoint_dir": out / "checkpoint" / f"round-{r}"})
             est = nxt
+        for k, val in asked.items():  # the fitted weights stay; the recorded settings are
+            setattr(est, k, val)      # the ones asked for (pushforward's are in pf_info)
         pf_info["epochs"] = epochs
     t_fit = time.perf_counter() - t1
     del X, Y

@@ -85,6 +85,25 @@ def visited_rows(model: LearnedModel, scene_data, result, frames: list[int]):
             np.tile(vid, n))
 
 
+def retrain_settings(meta: dict, dataset) -> dict:
+    """`train_model` keywords that repeat the first training's stability options (noise
+    injection, pushforward) in every DAgger retraining, read from model.json's record, so a
+    round retrains the model the user asked for, not a plain one."""
+    tr = meta.get("training") or {}
+    kw: dict = {}
+    noise, pf = tr.get("noise"), tr.get("pushforward")
+    if noise or pf:
+        kw["dataset"] = dataset
+    if noise:
+        kw.update(noise=float(noise["sigma"]), noise_copies=int(noise.get("copies", 1)),
+                  noise_frame_stride=int(noise.get("frame_stride", 1)))
+    if pf:
+        kw.update(pushforward=int(pf["steps"]), pushforward_rounds=int(pf.get("rounds", 1)),
+                  pushforward_epochs=int(pf["epochs"]) if pf.get("epochs") else None,
+                  pushforward_stride=int(pf.get("frame_stride", 1)))
+    return kw
+
+
 def run_dagger(model_dir: str | Path, feats_path: str | Path, dataset, rounds: int, comm,
                scenes: list[int] | None = None, steps: int = 500, start_frame: int = 0,
                drift: float = 1e-3, collect_every: int = 10, max_states: int = 20,
@@ -111,11 +130,23 @@ def run_dagger(model_dir: str | Path, feats_path: str | Path, dataset, rounds: i
     ds = dataset if hasattr(dataset, "read_scene") else Dataset(dataset)
     meta0 = read_meta(model_dir)
     kind, params = meta0["kind"], dict(meta0.get("params", {}))
-    if (meta0.get("training") or {}).get("noise"):
-        say("dagger: note: the retrained models do not repeat the noise injection")
+    retrain_kw = retrain_settings(meta0, ds)
     feats0 = FeatureData(feats_path)
+    train_scenes = feats0.require_scenes(ds)
     if scenes is None:
-        scenes = feats0.require_scenes(ds)
+        scenes = train_scenes
+    else:
+        scenes = [int(i) for i in scenes]
+        outside = [i for i in scenes if i not in set(train_scenes)]
+        if outside:
+            splits = feats0.meta.get("splits") or {}
+            where = {i: next((k for k, v in splits.items() if i in set(v)), "no split")
+                     for i in outside}
+            raise ValueError(
+                "dagger: scene(s) " + ", ".join(f"{i} ({where[i]})" for i in outside)
+                + f" are not in the train split of {feats_path}: DAgger adds its rollouts' "
+                  "states as training rows, so it may only roll out on train scenes "
+                  f"(the train split has {len(train_scenes)} scenes)")
     work = Path(work_dir) if work_dir is not None else model_dir.parent / (
         model_dir.name + ".dagger")
     agg = work / "features"
@@ -175,7 +206,7 @@ def run_dagger(model_dir: str | Path, feats_path: str | Path, dataset, rounds: i
             break
         model = LearnedModel(train_model(agg, kind, params, model_dir, comm, seed=seed,
                                          max_rows=max_rows, threads=threads,
-                                         log=log or (lambda *a, **k: None)))
+                                         log=log or (lambda *a, **k: None), **retrain_kw))
     final, _ = evaluate(model)
     record = None
     if rank == 0:

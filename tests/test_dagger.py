@@ -83,3 +83,69 @@ def test_run_dagger_records_rounds(trained):
     assert doc["training_checksum"] == agg.checksum != orig.checksum
     ids = agg.load_ids("train")
     assert (ids["frame"] < 0).sum() == added
+
+
+@pytest.fixture(scope="module")
+def three_splits(tmp_path_factory):
+    """A dataset whose feature pass has train, val and test scenes."""
+    from learn.dataset import run_pass
+    from learn.features import split_of
+    from swatch.mpi import world
+
+    tmp = tmp_path_factory.mktemp("splits")
+    fr = {"train": 0.5, "val": 0.25, "test": 0.25}
+    scenes = [Scene(rows=6, cols=6, n_steps=60, save_every=10, perturbation=0.2, seed=1,
+                    k_struct=500.0 + 40 * i) for i in range(8)]
+    ds = write_dummy_dataset(tmp / "ds", scenes, scenes_per_shard=4)
+    run_pass(ds.path, tmp / "feats", world(), set_name="study-k3b3", split_fractions=fr)
+    splits = FeatureData(tmp / "feats").meta["splits"]
+    assert all(splits[k] for k in ("train", "val", "test"))
+    assert splits["test"] == [i for i in range(8) if split_of(i, fr) == "test"]
+    return tmp, ds, splits
+
+
+def test_dagger_refuses_scenes_outside_the_train_split(three_splits):
+    """DAgger adds its rollouts' states as training rows: asked to roll out on a test (or
+    val) scene it must refuse by name, not train on held-out data while model.json still
+    lists the scene as test."""
+    from learn.train import train_model
+
+    tmp, ds, splits = three_splits
+    train_model(tmp / "feats", "linear", {}, tmp / "lin", None, log=lambda *a: None)
+    test, val = splits["test"][0], splits["val"][0]
+    with pytest.raises(ValueError, match=rf"scene\(s\) {test} \(test\), {val} \(val\)"):
+        run_dagger(tmp / "lin", tmp / "feats", ds, rounds=1, comm=None,
+                   scenes=[splits["train"][0], test, val], steps=20, log=lambda *a: None)
+    # nothing was retrained or recorded
+    assert "dagger" not in json.loads((tmp / "lin" / "model.json").read_text())
+
+
+def test_spring_law_fits_the_train_split_by_default(three_splits):
+    """`train_spring(dataset, ...)` without scenes fits the dataset's train split (its
+    config's fractions), never every scene."""
+    from learn.features import split_of
+    from learn.spring import train_spring
+
+    tmp, ds, _ = three_splits
+    fr = {k: ds.config.split[k] for k in ("train", "val", "test")}
+    want = [i for i in ds.scene_indices if split_of(i, fr) == "train"]
+    assert 0 < len(want) < len(ds)
+    train_spring(ds, tmp / "spring", None)
+    doc = json.loads((tmp / "spring" / "model.json").read_text())
+    assert doc["fit"]["scenes"] == want and doc["splits_from"] == "dataset config"
+
+
+def test_dagger_retrains_with_the_noise_it_was_trained_with(three_splits):
+    """A model trained with noise injection keeps it through DAgger's retraining, and
+    model.json records it (it used to retrain without noise, silently)."""
+    from learn.train import train_model
+
+    tmp, ds, splits = three_splits
+    train_model(tmp / "feats", "linear", {}, tmp / "noisy", None, noise=0.02, dataset=ds.path,
+                log=lambda *a: None)
+    run_dagger(tmp / "noisy", tmp / "feats", ds, rounds=1, comm=None, steps=60, drift=0.0,
+               collect_every=10, max_states=3, log=lambda *a: None)
+    doc = json.loads((tmp / "noisy" / "model.json").read_text())
+    assert doc["dagger"]["rounds"][0]["rows_added"] > 0
+    noise = doc["training"]["noise"]
+    assert noise is not None and noise["sigma"] == 0.02 and noise["rows"] > 0

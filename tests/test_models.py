@@ -386,6 +386,28 @@ def test_noise_rows_are_labelled_by_the_physics(cloth_data):
     assert not np.allclose(Yn[:n_free], Y0[:n_free], rtol=1e-2)
 
 
+def test_noise_rows_mirror_subsampled_train_rows_exactly(cloth_data, tmp_path):
+    """With --max-per-scene the feature pass samples a few (frame, vertex) pairs per scene;
+    noise rows at sigma = 0 are exactly those triples (same count, same features), not every
+    sampled frame paired with every sampled vertex (which gave 42x the rows)."""
+    from mpi4py import MPI
+
+    from learn.augment import noisy_rows
+    from learn.dataset import run_pass
+
+    ds, _ = cloth_data
+    run_pass(ds.path, tmp_path / "sub", MPI.COMM_SELF, set_name="stencil-k5b1",
+             max_per_scene=20, split_fractions={"train": 1.0, "val": 0.0, "test": 0.0})
+    feats = FeatureData(tmp_path / "sub")
+    X, _ = feats.load("train")
+    ids = feats.load_ids("train")
+    assert X.shape[0] == 40 and len(np.unique(ids["vertex"])) > 20  # subsampled for real
+    X0, _ = noisy_rows(ds, feats, 0.0, copies=1)
+    order = np.lexsort((ids["vertex"], ids["frame"], ids["scene"]))
+    assert X0.shape == X.shape
+    np.testing.assert_allclose(X0, X[order], rtol=1e-6, atol=1e-6)
+
+
 def test_pushforward_rows_step_with_the_model_and_relabel_with_the_physics(cloth_data, tmp_path):
     from factory.solver import Physics
     from learn.augment import pushforward_rows
@@ -414,7 +436,9 @@ def test_pushforward_rows_step_with_the_model_and_relabel_with_the_physics(cloth
                       pushforward=1, pushforward_rounds=1, pushforward_epochs=1,
                       pushforward_stride=2, log=lambda *a: None)
     pf = res.meta["training"]["pushforward"]
-    assert pf["steps"] == 1 and pf["rows"][0] > 0 and res.meta["params"]["epochs"] == 1
+    # model.json records the epochs asked for (2), pushforward's own (1) under pushforward
+    assert pf["steps"] == 1 and pf["rows"][0] > 0 and pf["epochs"] == 1
+    assert res.meta["params"]["epochs"] == 2 and res.meta["params"]["seed"] == 0
     assert not (tmp_path / "pf" / "checkpoint").exists()
     with pytest.raises(ValueError, match="pushforward training is for --model mlp"):
         train_model(feats.path, "linear", {}, tmp_path / "x", pushforward=1)

@@ -437,7 +437,7 @@ def test_rollout_cost_never_includes_numba_compilation(tmp_path):
     run_pass(ds.path, tmp_path / "feats", world(), set_name="stencil-k5b1-wind",
              split_fractions={"train": 1.0, "val": 0.0, "test": 0.0})
     train_model(tmp_path / "feats", "linear", {}, tmp_path / "lin", None, log=lambda *a: None)
-    train_spring(ds, tmp_path / "spring", None)
+    train_spring(ds, tmp_path / "spring", None, list(ds.scene_indices))
     script = tmp_path / "nojit.py"
     script.write_text(_NO_JIT_IN_LOOP)
     proc = subprocess.run([sys.executable, str(script), str(ds.path), "physics",
