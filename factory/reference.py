@@ -45,11 +45,13 @@ def accel_pre(scene: Scene, x: np.ndarray, v: np.ndarray, t: float = 0.0,
 
 def step(scene: Scene, x: np.ndarray, v: np.ndarray, t: float, pinned: np.ndarray,
          x0: np.ndarray, springs: cloth.SpringSet | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """One semi-implicit Euler step without colliders or strain limiting (reference only)."""
+    """One semi-implicit Euler substep (`scene.dt_sub`) without colliders or strain limiting
+    (reference only)."""
+    dts = scene.dt / scene.substeps
     a = accel_pre(scene, x, v, t, springs) - scene.damping * v
-    v = v + scene.dt * a
-    x = x + scene.dt * v
-    t1 = t + scene.dt
+    v = v + dts * a
+    x = x + dts * v
+    t1 = t + dts
     amp = scene.handle_amplitude if scene.pin == "handle" else 0.0
     om = 2 * math.pi * scene.handle_frequency
     axis = np.asarray(scene.handle_axis, dtype=float)
@@ -61,11 +63,19 @@ def step(scene: Scene, x: np.ndarray, v: np.ndarray, t: float, pinned: np.ndarra
 
 
 def simulate_steps(scene: Scene, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Run n_steps of the reference integrator from the scene's initial state."""
+    """Run n_steps steps of dt (each `scene.substeps` substeps, step n's substep j starting at
+    n dt + j dt / substeps) of the reference integrator from the scene's initial state."""
     sp = cloth.springs(scene.rows, scene.cols, scene.spacing)
     pinned = cloth.pinned_mask(scene)
     x0 = cloth.initial_positions(scene)
     x, v = x0.copy(), np.zeros_like(x0)
+    if scene.pin == "handle":  # the pins move with the handle's velocity from t = 0
+        axis = np.asarray(scene.handle_axis, dtype=float)
+        axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 0 else axis
+        om = 2 * math.pi * scene.handle_frequency
+        v[pinned] = scene.handle_amplitude * om * axis
+    dts = scene.dt / scene.substeps
     for n in range(n_steps):
-        x, v = step(scene, x, v, n * scene.dt, pinned, x0, sp)
+        for j in range(scene.substeps):
+            x, v = step(scene, x, v, n * scene.dt + j * dts, pinned, x0, sp)
     return x, v

@@ -145,9 +145,18 @@ def test_numba_forces_match_numpy_reference(seed):
     assert err < 1e-6, err
 
 
-def test_trajectory_matches_numpy_reference_with_moving_handle():
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_trajectory_matches_numpy_reference_with_moving_handle(substeps):
+    """The compiled loop and the numpy reference agree on a 300-step trajectory with a moving
+    handle, also when every step is split into substeps (stiffer material, gusty wind)."""
+    stiff = {} if substeps == 1 else dict(k_struct=9000.0, k_shear=2000.0, k_bend=300.0,
+                                          wind="gusty", wind_velocity=(1.0, 0.5, 0.0),
+                                          wind_drag=0.002, gust_amplitude=0.5,
+                                          gust_frequency=1.5, spring_damping=0.002)
     scene = Scene(rows=9, cols=7, pin="handle", handle_amplitude=0.05, handle_frequency=2.0,
-                  handle_axis=(1.0, 0.0, 1.0), n_steps=300, save_every=300)
+                  handle_axis=(1.0, 0.0, 1.0), n_steps=300, save_every=300, substeps=substeps,
+                  **stiff)
+    scene.validate()
     tr = simulate(scene)
     x_ref, _ = reference.simulate_steps(scene, 300)
     assert np.abs(tr.x[-1] - x_ref).max() < 1e-9 * scene.width + 1e-12
