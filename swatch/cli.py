@@ -20,8 +20,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "features": ("learn.dataset", "distributed feature pass: dataset -> feature shards + stats"),
     "train": ("swatch.train_cmd", "training: linear, knn, forest, mlp, spring (+ DAgger)"),
     "rollout": ("rollout.cli", "learned rollout of scenes: metrics.json + VTK series"),
-    "evaluate": ("rollout.evaluate", "roll a model out on held-out scenes, summarise metrics"),
+    "evaluate": ("rollout.evaluate", "every method on held-out scenes: evaluation.json"),
     "report": ("rollout.report", "speed vs accuracy, stability and capacity report"),
+    "select": ("rollout.select", "per scene family, the cheapest method meeting a tolerance"),
     "bench": ("bench.cli", "side-by-side benchmarks that print ratios"),
     "pipeline": ("swatch.pipeline", "all stages from one job config"),
 }
