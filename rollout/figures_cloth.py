@@ -183,21 +183,30 @@ def animation(ev: Evaluation, path: Path, key: tuple[str, int],
                    vmax)
     panels = ["truth"] + list(data)
     edge = _boundary(rows, cols)
+    # one figure, redrawn per frame: axes without ticks, the colour bar made once
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.0 * len(panels) + 0.9, 3.3),
+                             squeeze=False)
+    axes = axes[0]
+    for ax in axes:
+        ax.set_xlim(lim[0], lim[1])
+        ax.set_ylim(lim[2], lim[3])
+        ax.set_aspect("equal")
+        ax.axis("off")
+    fig.subplots_adjust(left=0.01, right=0.88, top=0.86, bottom=0.02, wspace=0.05)
+    if data:
+        sm = plt.cm.ScalarMappable(norm=norm, cmap=CMAP)
+        fig.colorbar(sm, cax=fig.add_axes([0.9, 0.12, 0.015, 0.7]), label="error (mm)")
     frames = []
     for s in steps:
-        fig, axes = plt.subplots(1, len(panels), figsize=(3.0 * len(panels) + 0.9, 3.3),
-                                 squeeze=False)
-        for ax, name in zip(axes[0], panels, strict=True):
-            ax.set_xlim(lim[0], lim[1])
-            ax.set_ylim(lim[2], lim[3])
-            ax.set_aspect("equal")
-            ax.set_xticks([])
-            ax.set_yticks([])
+        for ax in axes:
+            for art in list(ax.collections) + list(ax.lines):
+                art.remove()
+        kt = _frame_at(truth_src, s)
+        xt_all = truth_src["x_true"][kt].astype(np.float64)
+        for ax, name in zip(axes, panels, strict=True):
             if name == "truth":
-                k = _frame_at(truth_src, s)
-                x = truth_src["x_true"][k].astype(np.float64)
-                t = Triangulation(x @ right, x @ up, tri)
-                ax.tripcolor(t, np.zeros(len(x)), cmap="Greys", vmin=-1, vmax=3,
+                t = Triangulation(xt_all @ right, xt_all @ up, tri)
+                ax.tripcolor(t, np.zeros(len(xt_all)), cmap="Greys", vmin=-1, vmax=3,
                              shading="gouraud")
                 ax.set_title(f"truth, step {s}", fontsize=8)
                 continue
@@ -206,24 +215,20 @@ def animation(ev: Evaluation, path: Path, key: tuple[str, int],
             x = d["x"][k].astype(np.float64)
             e = np.clip(d["error"][k] * 1e3, norm.vmin, None)
             t = Triangulation(x @ right, x @ up, tri)
-            tc = ax.tripcolor(t, e, cmap=CMAP, norm=norm, shading="gouraud")
-            kt = _frame_at(truth_src, s)
-            xt = truth_src["x_true"][kt].astype(np.float64)[edge]
-            ax.plot(xt @ right, xt @ up, "-", color="grey", lw=0.7)
+            ax.tripcolor(t, e, cmap=CMAP, norm=norm, shading="gouraud")
+            xb = xt_all[edge]
+            ax.plot(xb @ right, xb @ up, "-", color="grey", lw=0.7)
             gone = s > d["stable"]
             ax.set_title(f"{name}" + (f": unstable at step {d['stable']}" if gone else
                                       f", max error {d['error'][k].max() * 1e3:.2g} mm"),
                          fontsize=8, color="red" if gone else "black")
-        fig.subplots_adjust(left=0.01, right=0.88, top=0.88, bottom=0.02, wspace=0.05)
-        if data:
-            fig.colorbar(tc, cax=fig.add_axes([0.9, 0.12, 0.015, 0.7]), label="error (mm)")
         fig.suptitle(f"{key[0]}-{key[1]:06d} {rows}x{cols} {p['pin']}, wind {p['wind']}: "
                      f"t = {s * p['dt']:.2f} s (grey outline: the truth)", fontsize=9)
         buf = io.BytesIO()
         fig.savefig(buf, dpi=DPI, format="png")
-        plt.close(fig)
         buf.seek(0)
         frames.append(Image.open(buf).convert("RGB").quantize(colors=96, method=2))
+    plt.close(fig)
     path.parent.mkdir(parents=True, exist_ok=True)
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=duration_ms,
                    loop=0, optimize=True)

@@ -39,9 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "family the cheapest method meeting each tolerance.")
     p.add_argument("eval", help="evaluation directory (swatch evaluate --out)")
     p.add_argument("--out", required=True, type=Path, help="report directory")
-    p.add_argument("--tolerance", action="append", default=None, metavar="E:N[@AT]",
-                   help="rel_rmse <= E at step AT (default 1000) and stable >= N steps; "
-                        "repeatable (default 0.01:1000 and 0.05:1000)")
+    p.add_argument("--tolerance", action="extend", nargs="+", default=None,
+                   metavar="E:N[@AT]",
+                   help="rel_rmse <= E at step AT (default 1000) and stable >= N steps; one "
+                        "or more (default 0.01:1000 0.05:1000)")
     p.add_argument("--family", default="size,pin,wind",
                    help="what defines a scene family (default size,pin,wind)")
     p.add_argument("--size-bins", default=None, metavar="B1,B2,...",
@@ -128,7 +129,9 @@ def front_text(ev: Evaluation, tag: str, front: list[str], at: int) -> str:
     parts = []
     for n in front:
         s = evaldata.summary(ev, n, tag, at)
-        parts.append(f"`{n}` ({num(s['speedup_median'])}x, {pct(s['error_median'])})")
+        fails = (f", failed on {s['n_failed_at']}/{s['n_error']} scenes"
+                 if s["n_failed_at"] else "")
+        parts.append(f"`{n}` ({num(s['speedup_median'])}x, {pct(s['error_median'])}{fails})")
     learned = [n for n in front if ev.methods[n]["kind"] != "physics"]
     txt = (f"**{tag}**: the Pareto front of median speedup against median rel_rmse at step "
            f"{at} is " + " -> ".join(parts) + ". ")
@@ -159,14 +162,17 @@ def failure_text(ev: Evaluation, tag: str) -> list[str]:
         else:
             line += f"stable over {H} steps on all {s['n']} scenes"
         if L:
+            notes = sorted({e["long_note"] for _, e in ev.entries(n, tag)
+                            if e["stop_reason"] is None and e.get("long") is None})
             if s["long_run"]:
                 lk = s["long_run"] - s["long_stable"]
                 line += (f"; long runs to {L:,} steps on {s['long_run']}: "
                          f"{s['long_stable']} stable"
                          + (f", {lk} failed (median at step "
                             f"{num(s['long_stable_median'], '.0f')})" if lk else ""))
-            elif s["stable_first"]:
-                line += "; no long run on these scenes (--long-scenes)"
+            if notes:
+                line += f"; {s['stable_first'] - s['long_run']} stable scene(s) without a " \
+                        f"long run ({'; '.join(notes)})"
         out.append(line + ".")
     return out
 
@@ -388,17 +394,35 @@ def write_report(ev: Evaluation, out: Path, tols: list[Tolerance], keys=evaldata
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Serial work; under mpiexec (the pipeline) rank 0 draws while the others wait."""
+    from swatch.errors import EXPECTED_ERRORS, one_line
+    from swatch.mpi import abort_on_error, collective_error, world
+
     a = build_parser().parse_args(argv)
-    tols = [parse_tolerance(t) for t in (a.tolerance or ["0.01:1000", "0.05:1000"])]
-    keys, bins = parse_keys(a.family), parse_bins(a.size_bins)
-    timing = read_timing(a.timing)
-    ev = evaldata.load(a.eval)
-    for tol in tols:  # an unrecorded --at fails here, before anything is drawn
-        for e in ev.doc["results"][:1]:
-            evaldata.error_at(e, tol.at)
-    drawn = write_report(ev, a.out, tols, keys, bins, a.cloth_methods, timing, a.command,
-                         not a.no_animation)
-    print(f"swatch report: {len(drawn)} figures -> {a.out / 'README.md'}")
+    comm = world()
+    try:  # bad input, seen alike by every rank: one line, nothing drawn
+        tols = [parse_tolerance(t) for t in (a.tolerance or ["0.01:1000", "0.05:1000"])]
+        keys, bins = parse_keys(a.family), parse_bins(a.size_bins)
+        timing = read_timing(a.timing)
+        ev = evaldata.load(a.eval)
+        for tol in tols:  # an unrecorded --at fails here, before anything is drawn
+            for e in ev.doc["results"][:1]:
+                evaldata.error_at(e, tol.at)
+        if a.cloth_methods:
+            unknown = [m for m in a.cloth_methods if m not in ev.methods]
+            if unknown:
+                raise ValueError(f"--cloth-methods {unknown}: not in the evaluation")
+    except EXPECTED_ERRORS as e:
+        msg = one_line(e)
+        if msg is None:
+            raise
+        return collective_error(comm, "report", msg)
+    with abort_on_error(comm):
+        if comm.Get_rank() == 0:
+            drawn = write_report(ev, a.out, tols, keys, bins, a.cloth_methods, timing,
+                                 a.command, not a.no_animation)
+            print(f"swatch report: {len(drawn)} figures and tables -> {a.out / 'README.md'}")
+    comm.Barrier()
     return 0
 
 

@@ -4,7 +4,10 @@ Stages run in order in one process per rank (generate -> features -> train -> ro
 report), each through its own `main(argv)`, so a pipeline run is exactly the sequence of
 commands a user could type, and each stage's resume logic applies: rerunning a killed pipeline
 redoes only what is missing. Output layout: `DIR/data`, `DIR/feats`, `DIR/models/<name>`,
-`DIR/rollouts/<name>`, `DIR/report`.
+`DIR/rollouts/<name>`, `DIR/eval` and `DIR/report` (the report stage is `swatch evaluate` of
+every trained model plus the [report] table's `methods` (default: the physics baselines), then
+`swatch report`; its table's keys are evaluate options except tolerance, family, size_bins,
+cloth_methods and no_animation, which go to report).
 """
 
 from __future__ import annotations
@@ -45,6 +48,22 @@ class Job:
     rollout_args: tuple[str, ...] = ()
     report_args: tuple[str, ...] | None = None
     stages: tuple[str, ...] = field(default=STAGES)
+    #: the [report] table's evaluate options and extra methods (baselines by default)
+    evaluate_args: tuple[str, ...] = ()
+    report_methods: tuple[str, ...] = ("baselines",)
+
+
+#: [report] keys that are `swatch report` options; the others are `swatch evaluate` options
+REPORT_KEYS = ("tolerance", "family", "size_bins", "cloth_methods", "no_animation", "command")
+
+
+def _report_tables(table: dict) -> tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]:
+    """[report] -> (extra methods, evaluate options, report options)."""
+    t = dict(table)
+    methods = t.pop("methods", ["baselines"])
+    methods = [methods] if isinstance(methods, str) else list(methods)
+    rep = {k: t.pop(k) for k in list(t) if k in REPORT_KEYS}
+    return (tuple(map(str, methods)), _args(t, "report"), _args(rep, "report"))
 
 
 def _args(section: dict, key: str) -> tuple[str, ...]:
@@ -109,11 +128,12 @@ def load_job(path: str | Path) -> Job:
     if len(set(names)) != len(names):
         raise JobError(f"{path}: train names must be unique, got {names}")
     stages = tuple(s for s in STAGES if s in d or s == "generate")
+    methods, ev_args, rep_args = _report_tables(d.get("report", {}))
     return Job(dataset_config=cfg, generate_args=_args(gen, "generate"),
                features_args=_args(d.get("features", {}), "features"), train=tuple(trains),
                rollout_args=_args(d.get("rollout", {}), "rollout"),
-               report_args=_args(d["report"], "report") if "report" in d else None,
-               stages=stages)
+               report_args=rep_args if "report" in d else None,
+               stages=stages, evaluate_args=ev_args, report_methods=methods)
 
 
 def _run(module: str, argv: list[str], comm) -> None:
@@ -154,8 +174,13 @@ def commands(job: Job, out: Path, stages: tuple[str, ...] | None = None
                          [str(out / "models" / t.name), "--dataset", str(data), "--out",
                           str(out / "rollouts" / t.name), *job.rollout_args]))
     if "report" in todo and job.report_args is not None:
+        # evaluate every trained model and the physics baselines, then draw the report
+        models = [str(out / "models" / t.name) for t in job.train]
+        cmds.append(("report[evaluate]", "rollout.evaluate",
+                     [*models, *job.report_methods, "--dataset", str(data), "--out",
+                      str(out / "eval"), *job.evaluate_args]))
         cmds.append(("report", "rollout.report",
-                     ["--runs", str(out), "--out", str(out / "report"), *job.report_args]))
+                     [str(out / "eval"), "--out", str(out / "report"), *job.report_args]))
     return cmds
 
 

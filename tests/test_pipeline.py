@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from mpirun import run_swatch
 
-from swatch.pipeline import JobError, load_job
+from swatch.pipeline import JobError, check_commands, commands, load_job
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,6 +36,12 @@ def test_main_job_runs_end_to_end_on_two_ranks(tmp_path):
         mesh = meshio.read(vtus[-1])
         assert {"velocity", "error", "pinned"} <= set(mesh.point_data)
         assert np.isfinite(mesh.points).all()
+    # the job ends with the evaluation of every model and the baselines, and its report
+    ev = json.loads((out / "eval" / "evaluation.json").read_text())
+    assert {"linear", "mlp", "spring", "physics", "physics-coarse:2"} <= {
+        m["name"] for m in ev["methods"]}
+    assert (out / "report" / "speed_accuracy.png").stat().st_size > 10_000
+    assert "## Speed against accuracy" in (out / "report" / "README.md").read_text()
 
 
 def test_job_config_errors_name_the_key(tmp_path):
@@ -54,10 +60,10 @@ def test_job_config_errors_name_the_key(tmp_path):
     """))
     with pytest.raises(JobError, match=r"train\[0\].name"):
         load_job(bad)
-    # a stage this version does not have is refused up front, not after hours of work
+    # an option the report stage does not have is refused up front, not after hours of work
     bad.write_text('[generate]\nconfig = "jobs/tiny.toml"\n[report]\nformat = "md"\n')
-    with pytest.raises(JobError, match="no report stage"):
-        load_job(bad)
+    with pytest.raises(JobError, match=r"\[report\[evaluate\]\].*--format"):
+        check_commands(commands(load_job(bad), tmp_path / "out"), bad)
 
 
 def test_shipped_jobs_parse_with_every_stage_option_valid(tmp_path):

@@ -1,0 +1,179 @@
+"""`swatch select` and the report's reading of an evaluation, on a constructed evaluation:
+the cheapest method meeting the tolerance wins, the runner-up is next, failures and missing
+horizons are never counted as meeting it, and "none meets it" is said when none does."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from mpirun import run_swatch
+from PIL import Image
+
+from rollout import evaldata, report
+from rollout.evaldata import FAILED, Tolerance
+from rollout.select import select
+
+CK = [1, 10, 100, 1000]
+
+
+def result(method, scene, cost, errs, stable=1000, reason=None, long=None, ref=1.0):
+    return {"method": method, "dataset": "d", "scene": scene, "horizon": 1000,
+            "stable_steps": stable, "stop_reason": reason, "compared_every": 1,
+            "rel_rmse_at": {str(c): (e if c <= stable else None) for c, e in zip(CK, errs,
+                                                                                 strict=True)},
+            "long": long, "long_note": "run" if long else "not run",
+            "timing": {"cost": cost, "speedup": ref / cost, "reference_cost": ref}}
+
+
+def scene(i, rows, cols, pin, wind="off"):
+    return {"dataset": "d", "index": i, "key": f"d-{i:06d}", "shown": False,
+            "params": {"rows": rows, "cols": cols, "n_vertices": rows * cols, "pin": pin,
+                       "wind": wind, "wind_speed": 0.0 if wind == "off" else 3.0,
+                       "weight_strain": 0.02 + 0.01 * i, "substeps": 1,
+                       "substep_over_limit": 0.8}}
+
+
+def method(name, family, kind="learned", cap=None):
+    return {"name": name, "family": family, "kind": kind, "spec": name,
+            "capacity": cap or {}, "fingerprint": name}
+
+
+@pytest.fixture
+def ev():
+    """Three scenes in two families (20x20 two_corners: scenes 0, 1; 30x10 top_edge: 2).
+
+    physics: exact, cost 1. coarse: cost 0.1, 2% error on family A, 8% on B. fast-mlp: cost
+    0.5, 0.5% on scene 0 but unstable on scene 1. spring: cost 2, 0.1% everywhere.
+    """
+    long = {"horizon": 100000, "stable_steps": 100000, "stop_reason": None,
+            "rel_rmse_at": {"100000": 0.0}, "timing": {}}
+    res = []
+    for i, fam in ((0, "A"), (1, "A"), (2, "B")):
+        res.append(result("physics", i, 1.0, [0, 0, 0, 0], long=long))
+        e = 0.02 if fam == "A" else 0.08
+        res.append(result("physics-coarse:2", i, 0.1, [e / 10, e / 4, e / 2, e]))
+        res.append(result("spring", i, 2.0, [1e-4, 5e-4, 1e-3, 1e-3]))
+    res.append(result("fast-mlp", 0, 0.5, [1e-4, 1e-3, 3e-3, 5e-3]))
+    res.append(result("fast-mlp", 1, 0.5, [1e-4, 0.1, None, None], stable=60,
+                      reason="rel_rmse"))
+    res.append(result("fast-mlp", 2, 0.5, [1e-4, 1e-3, 3e-3, 5e-3]))
+    doc = {"format_version": 1, "settings": {"steps": 1000, "long": 100000,
+                                             "long_scenes": None, "frame_every": 20},
+           "checkpoints": CK, "long_checkpoints": [100000],
+           "datasets": [{"tag": "d", "path": "/x", "sha256": "0", "config_name": "t",
+                         "n_scenes_in_dataset": 3, "scenes": [0, 1, 2], "chosen": "test"}],
+           "methods": [method("physics", "physics", "physics"),
+                       method("physics-coarse:2", "physics-coarse", "physics", {"S": 2}),
+                       method("fast-mlp", "mlp", cap={"hidden": 8, "depth": 1,
+                                                      "n_weights": 100}),
+                       method("spring", "spring", cap={"n_weights": 32})],
+           "scenes": [scene(0, 20, 20, "two_corners"), scene(1, 20, 20, "two_corners"),
+                      scene(2, 30, 10, "top_edge", "gusty")],
+           "results": res, "run": {"ranks": 1, "wall_seconds": 1.0}}
+    return evaldata.Evaluation(doc)
+
+
+def rows_by_family(rows):
+    return {r["family"]: r for r in rows}
+
+
+def test_select_picks_the_cheapest_meeting_the_tolerance(ev):
+    rows = rows_by_family(select(ev, Tolerance(0.05, 1000, 1000)))
+    a, b = rows["20x20 two_corners off"], rows["30x10 top_edge gusty"]
+    # family A: coarse meets 5% on both scenes and is the cheapest; fast-mlp fails scene 1
+    assert a["cheapest"]["method"] == "physics-coarse:2" and a["cheapest"]["cost"] == 0.1
+    assert a["runner_up"]["method"] == "physics"
+    assert "unstable at step 60" in a["failing"]["fast-mlp"]
+    # family B: coarse's 8% is over; fast-mlp (0.5) beats physics (1.0) and spring (2.0)
+    assert b["cheapest"]["method"] == "fast-mlp" and b["runner_up"]["method"] == "physics"
+    assert "rel_rmse 0.08" in b["failing"]["physics-coarse:2"]
+    assert b["meeting"] == ["fast-mlp", "physics", "spring"]
+
+
+def test_select_says_when_none_meets(ev):
+    rows = rows_by_family(select(ev, Tolerance(1e-4, 1000, 1000),
+                                 methods=["fast-mlp", "spring", "physics-coarse:2"]))
+    assert all(r["cheapest"] is None for r in rows.values())
+    from rollout.select import format_table
+
+    text = format_table(list(rows.values()), Tolerance(1e-4, 1000, 1000))
+    assert "none meets the tolerance" in text and "no method meets the tolerance on 2 of 2" \
+        in text
+
+
+def test_stability_beyond_the_horizon_needs_a_long_run(ev):
+    """Only the reference has a long run here: only it can promise 100,000 stable steps."""
+    rows = select(ev, Tolerance(0.5, 100000, 1000))
+    assert {r["cheapest"]["method"] for r in rows} == {"physics"}
+    assert all(r["runner_up"] is None for r in rows)
+    assert "not run to 100000 steps" in rows[0]["failing"]["spring"]
+
+
+def test_family_keys_and_size_bins(ev):
+    rows = select(ev, Tolerance(0.05, 1000), keys=("size",), size_bins=(16, 32))
+    assert [r["family"] for r in rows] == ["17-32x1-16", "17-32x17-32"]
+    with pytest.raises(ValueError, match="not in the evaluation"):
+        select(ev, Tolerance(0.05, 1000), methods=["nope"])
+
+
+def test_error_at_counts_failures_and_strides():
+    e = result("m", 0, 1.0, [1e-3, 1e-2, None, None], stable=50, reason="stretch")
+    assert evaldata.error_at(e, 10) == 1e-2
+    assert evaldata.error_at(e, 100) == FAILED and evaldata.error_at(e, 1000) == FAILED
+    assert evaldata.error_at(e, 5000) == FAILED  # failed: whatever later step is asked
+    ok = result("m", 0, 1.0, [1e-3, 1e-2, 2e-2, 3e-2])
+    assert evaldata.error_at(ok, 5000) is None  # never run that far
+    with pytest.raises(evaldata.EvaluationError, match="not a recorded checkpoint"):
+        evaldata.error_at(ok, 7)
+    assert evaldata.median([1.0, FAILED, FAILED]) == FAILED
+    assert evaldata.median([1.0, 2.0, FAILED]) == 2.0
+
+
+def test_pareto_front():
+    pts = [("ref", 1.0, 0.0), ("coarse", 8.0, 0.02), ("dt", 1.2, 0.09), ("slow", 0.3, 1e-8),
+           ("fast-bad", 20.0, 0.3), ("failed", 30.0, float("inf"))]
+    assert evaldata.pareto(pts) == ["ref", "coarse", "fast-bad"]
+
+
+def test_report_on_a_constructed_evaluation(ev, tmp_path):
+    """No frames were kept: the charts and tables are still written, and the text says which
+    method is on the front at which error, with its failures, and where each fails."""
+    drawn = report.write_report(ev, tmp_path, [Tolerance(0.05, 1000)])
+    assert "animation" not in drawn
+    for name in report.FIGURES:
+        with Image.open(tmp_path / name) as im:
+            a = np.asarray(im.convert("RGB"), dtype=np.int16)
+        assert (np.abs(a - 255).sum(-1) > 30).mean() > 0.02, name
+    text = (tmp_path / "README.md").read_text()
+    # fast-mlp: 2x at a median 0.5% (its failure on scene 1 counted): on the front
+    assert ("`physics` (1x, 0) -> `fast-mlp` (2x, 0.5%, failed on 1/3 scenes) -> "
+            "`physics-coarse:2` (10x, 2%)") in text
+    assert "Learned model(s) on the front: `fast-mlp`" in text
+    assert "`fast-mlp`: left the bounds on 1/3 scenes within 1000 steps (1 rel_rmse" in text
+
+
+def test_report_says_when_nothing_learned_beats_the_physics(ev, tmp_path):
+    for r in ev.doc["results"]:
+        if r["method"] == "fast-mlp":
+            r["timing"].update(cost=3.0, speedup=1 / 3)
+    report.write_report(evaldata.Evaluation(ev.doc), tmp_path, [Tolerance(0.05, 1000)])
+    text = (tmp_path / "README.md").read_text()
+    assert "`physics` (1x, 0) -> `physics-coarse:2` (10x, 2%)." in text
+    assert "No learned model is on the front: nothing learned beats the physics" in text
+
+
+def test_select_cli_json(ev, tmp_path):
+    (tmp_path / "evaluation.json").write_text(json.dumps(ev.doc))
+    proc = run_swatch(0, "select", str(tmp_path), "--max-error", "0.05", "--min-stable",
+                      "1000", "--json", timeout=120)
+    out = json.loads(proc.stdout)
+    assert out["tolerance"] == {"max_error": 0.05, "min_stable": 1000, "at": 1000}
+    assert {r["family"]: r["cheapest"]["method"] for r in out["families"]} == {
+        "20x20 two_corners off": "physics-coarse:2", "30x10 top_edge gusty": "fast-mlp"}
+    bad = run_swatch(0, "select", str(tmp_path / "nope"), "--max-error", "0.05",
+                     "--min-stable", "10", check=False, timeout=120)
+    assert bad.returncode != 0
+    assert bad.stderr.strip().startswith("swatch select: error:") and \
+        len(bad.stderr.strip().splitlines()) == 1
