@@ -304,3 +304,15 @@ def pareto(points: list[tuple[str, float, float]]) -> list[str]:
         if not dominated:
             front.append((s, n))
     return [n for _, n in sorted(front)]
+
+
+def front_of(ev: Evaluation, dataset: str, at: int = 1000) -> list[str]:
+    """The Pareto front of median speedup against median rel_rmse at `at` on a dataset: the
+    methods whose median error is a number (not a failure), by increasing speedup."""
+    pts = []
+    for n in ev.method_names:
+        s = summary(ev, n, dataset, at)
+        e, sp = s["error_median"], s["speedup_median"]
+        if s["n"] and sp and e is not None and e != FAILED:
+            pts.append((n, sp, e))
+    return pareto(pts)

@@ -118,9 +118,7 @@ def speed_accuracy(ev: Evaluation, path: Path, at: int = 1000) -> dict:
             if len(ok) > 1:
                 ax.plot(*zip(*ok, strict=True), "-", color=st[chain[-1]]["color"], lw=1.2,
                         alpha=0.7, zorder=1)
-        front_pts = [(n, s["speedup_median"] or math.nan, y_of(s) if y_of(s) < FAIL_Y
-                      else math.inf) for n, s in pts.items()]
-        front = evaldata.pareto(front_pts)
+        front = evaldata.front_of(ev, tag, at)
         fronts[tag] = front
         if front:
             fx = [pts[n]["speedup_median"] for n in front]

@@ -274,28 +274,32 @@ def need_text(ev: Evaluation, rows_all) -> list[str]:
 # ---------------------------------------------------------------------------- report
 def write_report(ev: Evaluation, out: Path, tols: list[Tolerance], keys=evaldata.FAMILY_KEYS,
                  bins=(), cloth_methods=None, timing=(), command=None,
-                 animation: bool = True) -> dict:
-    """Draw every figure into `out` and write `out/README.md`; returns what was drawn."""
+                 animation: bool = True, draw: bool = True) -> dict:
+    """Draw every figure into `out` and write `out/README.md`; returns what was drawn.
+    `draw=False` writes the text only (the figures' names are still linked)."""
     from rollout import figures, figures_cloth
 
     out.mkdir(parents=True, exist_ok=True)
     H = ev.settings["steps"]
     at = min(1000, H)
-    drawn = {"speed_accuracy": figures.speed_accuracy(ev, out / FIGURES[0], at),
-             "error_vs_step": figures.error_vs_step(ev, out / FIGURES[1]),
-             "stability": figures.stability_maps(ev, out / FIGURES[2], out / FIGURES[3]),
-             "capacity": figures.capacity_sweep(ev, out / FIGURES[4], at),
-             "cost_vs_vertices": figures.cost_vs_vertices(ev, out / FIGURES[5])}
+    drawn: dict = {}
+    if draw:
+        drawn = {"speed_accuracy": figures.speed_accuracy(ev, out / FIGURES[0], at),
+                 "error_vs_step": figures.error_vs_step(ev, out / FIGURES[1]),
+                 "stability": figures.stability_maps(ev, out / FIGURES[2], out / FIGURES[3]),
+                 "capacity": figures.capacity_sweep(ev, out / FIGURES[4], at),
+                 "cost_vs_vertices": figures.cost_vs_vertices(ev, out / FIGURES[5])}
     shown = figures_cloth.shown_scenes(ev)
     cloth = []
     for key in shown:
         name = f"error_on_cloth_{key[0]}.png"
-        drawn[name] = figures_cloth.error_on_cloth(ev, out / name, key, cloth_methods)
+        if draw:
+            drawn[name] = figures_cloth.error_on_cloth(ev, out / name, key, cloth_methods)
         cloth.append((key, name))
-    if animation and shown:
+    if animation and shown and draw:
         drawn["animation"] = figures_cloth.animation(ev, out / "animation.gif", shown[0],
                                                      cloth_methods)
-    fronts = drawn["speed_accuracy"]["front"]
+    fronts = {tag: evaldata.front_of(ev, tag, at) for tag in ev.datasets}
 
     run = ev.doc.get("run", {})
     L = ev.settings.get("long") or 0

@@ -63,7 +63,7 @@ def setup(tmp_path_factory):
 def args(setup, out, methods=None, extra=()) -> list[str]:
     return [*(methods or setup["methods"]), "--dataset", str(setup["data"]), "--out", str(out),
             "--steps", STEPS, "--long", LONG, "--long-scenes", "2", "--split", "all",
-            *extra]
+            "--frame-every", "6", *extra]
 
 
 @pytest.fixture(scope="module")

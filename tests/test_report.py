@@ -158,7 +158,8 @@ def test_report_says_when_nothing_learned_beats_the_physics(ev, tmp_path):
     for r in ev.doc["results"]:
         if r["method"] == "fast-mlp":
             r["timing"].update(cost=3.0, speedup=1 / 3)
-    report.write_report(evaldata.Evaluation(ev.doc), tmp_path, [Tolerance(0.05, 1000)])
+    report.write_report(evaldata.Evaluation(ev.doc), tmp_path, [Tolerance(0.05, 1000)],
+                        draw=False)
     text = (tmp_path / "README.md").read_text()
     assert "`physics` (1x, 0) -> `physics-coarse:2` (10x, 2%)." in text
     assert "No learned model is on the front: nothing learned beats the physics" in text
