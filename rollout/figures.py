@@ -125,12 +125,19 @@ def speed_accuracy(ev: Evaluation, path: Path, at: int = 1000) -> dict:
             fy = [y_of(pts[n]) for n in front]
             ax.plot(fx, fy, "-", color="green", lw=7, alpha=0.2, zorder=0,
                     solid_capstyle="round", label="Pareto front: " + ", ".join(front))
-        for k, (name, s) in enumerate(pts.items()):
+        order = sorted((s["speedup_median"] or 0, n) for n, s in pts.items())
+        rank = {n: k for k, (_, n) in enumerate(order)}
+        failed_rank = {n: k for k, n in enumerate(
+            n for _, n in order if y_of(pts[n]) >= FAIL_Y)}
+        for name, s in pts.items():
             x = s["speedup_median"]
             if not x:
                 continue
+            k = rank[name]
             y = y_of(s)
             failed = y >= FAIL_Y
+            if failed:  # stagger failures upwards so their labels do not collide
+                y = FAIL_Y * 1.45 ** failed_rank[name]
             sty = st[name]
             if failed:
                 ax.scatter([x], [y], marker="X", s=110, color=sty["color"],
@@ -165,7 +172,7 @@ def speed_accuracy(ev: Evaluation, path: Path, at: int = 1000) -> dict:
         ax.axvline(1.0, color="grey", lw=0.6, ls=":")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_ylim(floor / 2, FAIL_Y * 2)
+        ax.set_ylim(floor / 2, FAIL_Y * 1.45 ** max(len(failed_rank), 1) * 1.3)
         ax.set_xlabel("speedup over the reference solver (CPU s per simulated s, median over "
                       "scenes)")
         ax.set_ylabel(f"rel_rmse at step {at} (median over scenes; bars: quartiles)")
@@ -244,7 +251,7 @@ def error_vs_step(ev: Evaluation, path: Path) -> dict:
             ax.axhline(RMSE_LIMIT, color="red", lw=0.8, ls="--")
             if ev.settings.get("long"):
                 ax.axvline(ev.settings["steps"], color="grey", lw=0.7, ls=":")
-                ax.text(ev.settings["steps"] * 1.1, 0.03, "long runs: fewer scenes",
+                ax.text(ev.settings["steps"] * 1.15, 0.78, "long runs:\nfewer scenes",
                         fontsize=7, color="grey", transform=ax.get_xaxis_transform())
             ax.set_xscale("log")
             ax.set_yscale("log")
@@ -273,7 +280,7 @@ def stability_maps(ev: Evaluation, path_size: Path, path_wind: Path) -> dict:
     small multiples, one panel per method, colour = stable steps of the longest run."""
     names = ev.method_names
     top = max([ev.settings["steps"]] + [ev.settings.get("long") or 0])
-    norm = LogNorm(1, top)
+    norm = LogNorm(10, top)
     cmap = plt.cm.viridis
     markers = {t: m for t, m in zip(ev.datasets, "os^Dv", strict=False)}
     pins = sorted({s["params"]["pin"] for s in ev.scenes.values()})
@@ -302,9 +309,9 @@ def stability_maps(ev: Evaluation, path_size: Path, path_wind: Path) -> dict:
                     continue
                 full = np.array(full)
                 xs, ys, cs = np.array(xs), np.array(ys), np.array(cs)
-                ax.scatter(xs[~full], ys[~full], c=cs[~full], cmap=cmap, norm=norm, s=26,
-                           marker=markers[tag], edgecolor="red", linewidth=0.8)
-                ax.scatter(xs[full], ys[full], c=cs[full], cmap=cmap, norm=norm, s=26,
+                ax.scatter(xs[~full], ys[~full], c=cs[~full], cmap=cmap, norm=norm, s=34,
+                           marker=markers[tag], edgecolor="red", linewidth=1.3)
+                ax.scatter(xs[full], ys[full], c=cs[full], cmap=cmap, norm=norm, s=30,
                            marker=markers[tag], edgecolor="black", linewidth=0.4)
                 n_pts += len(xs)
             ax.set_title(name, fontsize=9)
@@ -431,7 +438,7 @@ def cost_vs_vertices(ev: Evaluation, path: Path) -> dict:
     """Cost per simulated second against the number of vertices, per method, log-log, with
     a power-law fit per method (its exponent in the legend)."""
     st = style(ev)
-    fig, ax = plt.subplots(figsize=(8.5, 6))
+    fig, ax = plt.subplots(figsize=(11, 6))
     n_methods = 0
     for n in ev.method_names:
         xs, ys = [], []
@@ -461,7 +468,7 @@ def cost_vs_vertices(ev: Evaluation, path: Path) -> dict:
     ax.set_title("How each method's cost grows with the cloth (each point a scene)",
                  fontsize=10)
     ax.grid(True, which="major", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", ncol=2)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     fig.tight_layout()
     _save(fig, path)
     return {"methods": n_methods}

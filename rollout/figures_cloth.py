@@ -52,16 +52,40 @@ def shown_scenes(ev: Evaluation) -> list[tuple[str, int]]:
     return [k for k, s in ev.scenes.items() if s.get("shown")]
 
 
-def default_methods(ev: Evaluation, limit: int = 6) -> list[str]:
-    """Learned models first, then the smallest-factor baselines (the reference has no error
-    to show)."""
-    learned = [n for n in ev.method_names if ev.methods[n]["kind"] != "physics"]
+def _smallest_baselines(ev: Evaluation) -> list[str]:
     base = []
     for fam, key in (("physics-coarse", "S"), ("physics-dt", "F")):
         members = sorted((ev.methods[n]["capacity"].get(key, 0), n) for n in ev.method_names
                          if ev.methods[n]["family"] == fam)
         base += [n for _, n in members[:1]]
-    return (learned + base)[:limit]
+    return base
+
+
+def default_methods(ev: Evaluation, limit: int = 8) -> list[str]:
+    """Learned models, then the smallest-factor baselines (the reference has no error to
+    show); learned ones are dropped from the end past `limit`, never the baselines."""
+    learned = [n for n in ev.method_names if ev.methods[n]["kind"] != "physics"]
+    base = _smallest_baselines(ev)
+    return learned[:max(0, limit - len(base))] + base
+
+
+def animation_methods(ev: Evaluation) -> list[str]:
+    """Three to watch: the most stable learned model (then the most accurate), the learned
+    model with the most weights (the generic network), the smallest coarse baseline."""
+    from rollout import evaldata
+
+    learned = [n for n in ev.method_names if ev.methods[n]["kind"] != "physics"]
+
+    def score(n: str) -> tuple:
+        s = evaldata.summary(ev, n, None)
+        e = s["error_median"]
+        return (-s["stable_first"], e if e is not None else math.inf)
+
+    out = sorted(learned, key=score)[:1]
+    big = sorted(learned, key=lambda n: -(ev.methods[n]["capacity"].get("n_weights") or 0))
+    out += [n for n in big[:1] if n not in out]
+    out += _smallest_baselines(ev)[:1]
+    return out[:3]
 
 
 def _frame_at(d: dict, step: int) -> int | None:
@@ -91,7 +115,7 @@ def error_on_cloth(ev: Evaluation, path: Path, key: tuple[str, int],
     vmin = max(float(np.nanpercentile(pos, 2)) if pos.size else 1e-3, vmax * 1e-5)
     norm = LogNorm(vmin, vmax)
     nr, nc = len(data), len(steps)
-    fig, axes = plt.subplots(nr, nc, figsize=(2.6 * nc + 1.4, 2.3 * nr + 0.8),
+    fig, axes = plt.subplots(nr, nc, figsize=(2.3 * nc + 1.6, 1.95 * nr + 0.8),
                              squeeze=False)
     im = None
     cells = 0
@@ -153,7 +177,7 @@ def animation(ev: Evaluation, path: Path, key: tuple[str, int],
     """GIF of the scene: truth, then each method coloured by its error (mm)."""
     from PIL import Image
 
-    methods = (methods or default_methods(ev, 3))[:3]
+    methods = (methods or animation_methods(ev))[:3]
     data = {m: load_frames(ev, m, key) for m in methods}
     data = {m: d for m, d in data.items() if d is not None}
     truth_src = load_frames(ev, "physics", key)
@@ -192,7 +216,7 @@ def animation(ev: Evaluation, path: Path, key: tuple[str, int],
         ax.set_ylim(lim[2], lim[3])
         ax.set_aspect("equal")
         ax.axis("off")
-    fig.subplots_adjust(left=0.01, right=0.88, top=0.86, bottom=0.02, wspace=0.05)
+    fig.subplots_adjust(left=0.01, right=0.88, top=0.8, bottom=0.02, wspace=0.05)
     if data:
         sm = plt.cm.ScalarMappable(norm=norm, cmap=CMAP)
         fig.colorbar(sm, cax=fig.add_axes([0.9, 0.12, 0.015, 0.7]), label="error (mm)")

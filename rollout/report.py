@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage wall times (TSV: stage, seconds, finished) to include")
     p.add_argument("--command", default=None, help="the command that made the run, quoted")
     p.add_argument("--no-animation", action="store_true", help="skip animation.gif")
+    p.add_argument("--notes", type=Path, default=None,
+                   help="a Markdown file of reading notes to include after 'What it shows' "
+                        "(kept beside the job that makes the report)")
     return p
 
 
@@ -274,7 +277,7 @@ def need_text(ev: Evaluation, rows_all) -> list[str]:
 # ---------------------------------------------------------------------------- report
 def write_report(ev: Evaluation, out: Path, tols: list[Tolerance], keys=evaldata.FAMILY_KEYS,
                  bins=(), cloth_methods=None, timing=(), command=None,
-                 animation: bool = True, draw: bool = True) -> dict:
+                 animation: bool = True, draw: bool = True, notes: str | None = None) -> dict:
     """Draw every figure into `out` and write `out/README.md`; returns what was drawn.
     `draw=False` writes the text only (the figures' names are still linked)."""
     from rollout import figures, figures_cloth
@@ -339,6 +342,8 @@ def write_report(ev: Evaluation, out: Path, tols: list[Tolerance], keys=evaldata
     lines += ["Where each method fails:", ""]
     for tag in ev.datasets:
         lines += [f"- **{tag}**"] + [f"  - {t}" for t in failure_text(ev, tag)]
+    if notes:
+        lines += ["", notes.strip()]
     lines += ["", "## Speed against accuracy", "", "![speed against accuracy]"
               "(speed_accuracy.png)", "",
               f"Each marker is a method: its median speedup over the reference solver (CPU "
@@ -408,6 +413,7 @@ def main(argv: list[str] | None = None) -> int:
         tols = [parse_tolerance(t) for t in (a.tolerance or ["0.01:1000", "0.05:1000"])]
         keys, bins = parse_keys(a.family), parse_bins(a.size_bins)
         timing = read_timing(a.timing)
+        notes = a.notes.read_text() if a.notes else None
         ev = evaldata.load(a.eval)
         for tol in tols:  # an unrecorded --at fails here, before anything is drawn
             for e in ev.doc["results"][:1]:
@@ -424,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     with abort_on_error(comm):
         if comm.Get_rank() == 0:
             drawn = write_report(ev, a.out, tols, keys, bins, a.cloth_methods, timing,
-                                 a.command, not a.no_animation)
+                                 a.command, not a.no_animation, notes=notes)
             print(f"swatch report: {len(drawn)} figures and tables -> {a.out / 'README.md'}")
     comm.Barrier()
     return 0
