@@ -64,5 +64,6 @@ stage evaluate "${MPI[@]}" evaluate "$OUT"/models/* baselines \
   --dataset "$OUT/train" --dataset "$OUT/heldout" --out "$OUT/eval" \
   --steps 1000 --long 100000 --long-scenes 2 --max-scenes "${MAX_SCENES:-16}"
 stage report "$BIN/python" -m swatch report "$OUT/eval" --out "$REPORT" \
-  --timing "$TIMING" --command "bash jobs/report.sh $OUT $REPORT" --size-bins 16,32,48
+  --timing "$TIMING" --command "bash jobs/report.sh $OUT $REPORT" --size-bins 16,32,48 \
+  --notes jobs/report_notes.md
 echo "report: $REPORT/README.md"

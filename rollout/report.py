@@ -101,10 +101,15 @@ def machine() -> str:
 
 
 def git_commit() -> str:
+    """The code's commit, marked when the code (not the report) had uncommitted changes."""
+    here = Path(__file__).resolve().parent
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=10, cwd=Path(__file__).resolve().parent)
-        return out.stdout.strip() or "unknown"
+                             text=True, timeout=10, cwd=here)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "..", ":!../docs"],
+                               capture_output=True, text=True, timeout=10, cwd=here)
+        sha = out.stdout.strip() or "unknown"
+        return sha + (" + uncommitted changes" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -168,11 +173,14 @@ def failure_text(ev: Evaluation, tag: str) -> list[str]:
             notes = sorted({e["long_note"] for _, e in ev.entries(n, tag)
                             if e["stop_reason"] is None and e.get("long") is None})
             if s["long_run"]:
-                lk = s["long_run"] - s["long_stable"]
+                fails = sorted((e["long"]["stable_steps"], e["long"]["stop_reason"])
+                               for _, e in ev.entries(n, tag)
+                               if e.get("long") and e["long"]["stop_reason"])
                 line += (f"; long runs to {L:,} steps on {s['long_run']}: "
                          f"{s['long_stable']} stable"
-                         + (f", {lk} failed (median at step "
-                            f"{num(s['long_stable_median'], '.0f')})" if lk else ""))
+                         + (f", {len(fails)} failed (at step "
+                            + ", ".join(f"{st:,} ({r})" for st, r in fails) + ")"
+                            if fails else ""))
             if notes:
                 line += f"; {s['stable_first'] - s['long_run']} stable scene(s) without a " \
                         f"long run ({'; '.join(notes)})"
@@ -315,8 +323,14 @@ def write_report(ev: Evaluation, out: Path, tols: list[Tolerance], keys=evaldata
               "that run computed (records reused from earlier runs cost nothing)"]
     if timing:
         total = sum(t for _, t in timing)
-        lines.append(f"- wall time of the whole run: {total / 60:.1f} min ("
-                     + ", ".join(f"{s} {t:.0f} s" for s, t in timing) + ")")
+        per: dict[str, list[float]] = {}
+        for stage, t in timing:
+            per.setdefault(stage, []).append(t)
+        lines.append(f"- wall time of the whole run, every stage and every resume summed: "
+                     f"{total / 60:.1f} min (" + ", ".join(
+                         f"{st} {sum(ts):.0f} s" + (f" in {len(ts)} runs" if len(ts) > 1
+                                                    else "")
+                         for st, ts in per.items()) + ")")
     lines += ["", "Datasets and scenes:", ""]
     for d in ev.doc["datasets"]:
         lines.append(f"- `{d['tag']}` ({d['config_name']}, {d['n_scenes_in_dataset']} scenes "
