@@ -270,6 +270,15 @@ def error_vs_step(ev: Evaluation, path: Path) -> dict:
 
 
 # ---------------------------------------------------------------------------- 3
+def _vertex_ticks(ax, lo: float, hi: float) -> None:
+    """Readable ticks on a log axis of vertex counts (1-2-5 values inside the range)."""
+    ticks = [m * 10 ** e for e in range(0, 7) for m in (1, 2, 5) if lo <= m * 10 ** e <= hi]
+    if len(ticks) >= 2:
+        ax.set_xticks(ticks)
+        ax.set_xticklabels([f"{t:g}" for t in ticks])
+    ax.xaxis.set_minor_formatter(NullFormatter())
+
+
 def _grid(n: int, ncols: int = 4) -> tuple[int, int]:
     ncols = min(ncols, n)
     return math.ceil(n / ncols), ncols
@@ -317,7 +326,8 @@ def stability_maps(ev: Evaluation, path_size: Path, path_wind: Path) -> dict:
             ax.set_title(name, fontsize=9)
             if which == "size":
                 ax.set_xscale("log")
-                ax.xaxis.set_minor_formatter(NullFormatter())
+                nv = [sc["params"]["n_vertices"] for sc in ev.scenes.values()]
+                _vertex_ticks(ax, min(nv), max(nv))
                 ax.set_xlabel("cloth size (vertices)", fontsize=8)
                 ax.set_ylabel("weight strain", fontsize=8)
             else:
@@ -462,7 +472,8 @@ def cost_vs_vertices(ev: Evaluation, path: Path) -> dict:
         n_methods += 1
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.xaxis.set_minor_formatter(NullFormatter())
+    nv = [sc["params"]["n_vertices"] for sc in ev.scenes.values()]
+    _vertex_ticks(ax, min(nv), max(nv))
     ax.set_xlabel("vertices (rows x cols)")
     ax.set_ylabel("cost (CPU s per simulated s, one thread)")
     ax.set_title("How each method's cost grows with the cloth (each point a scene)",
