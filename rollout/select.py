@@ -7,9 +7,10 @@
 on a family if, on every evaluated scene of the family, it stays stable for at least
 `--min-stable` steps (its long run counts where it had one) and its rel_rmse at step `--at`
 is at most `--max-error`. Among those, the cheapest by median measured cost (CPU s per
-simulated s) wins; the runner-up is the next. The physics reference always meets any error
-tolerance, so with it among the methods the answer is never empty; `--methods` restricts the
-candidates (e.g. to learned models), and a family no candidate serves says so.
+simulated s) wins; the runner-up is the next. The physics reference meets any error
+tolerance over the steps it was run, so with it among the candidates an answer exists unless
+`--min-stable` asks for more steps than were run; `--methods` restricts the candidates (e.g.
+to learned models), and a family no candidate serves says so.
 """
 
 from __future__ import annotations
