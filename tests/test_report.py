@@ -178,3 +178,17 @@ def test_select_cli_json(ev, tmp_path):
     assert bad.returncode != 0
     assert bad.stderr.strip().startswith("swatch select: error:") and \
         len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_report_bad_input_one_line(ev, tmp_path):
+    (tmp_path / "evaluation.json").write_text(json.dumps(ev.doc))
+    for args, match in (([str(tmp_path / "nope"), "--out", str(tmp_path / "r")], "not found"),
+                        ([str(tmp_path), "--out", str(tmp_path / "r"), "--tolerance", "0.1"],
+                         "E:N or E:N@AT"),
+                        ([str(tmp_path), "--out", str(tmp_path / "r"), "--tolerance",
+                          "0.1:10@7"], "not a recorded checkpoint")):
+        proc = run_swatch(0, "report", *args, check=False, timeout=120)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode != 0 and len(lines) == 1, proc.stderr
+        assert lines[0].startswith("swatch report: error:") and match in lines[0]
+        assert not (tmp_path / "r").exists()
