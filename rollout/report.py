@@ -77,7 +77,7 @@ def pct(v) -> str:
         return "failed"
     if v == 0:
         return "0"
-    return f"{100 * v:.2g}%" if v >= 1e-4 else f"{v:.1e}"
+    return f"{100 * v:.2g}%"
 
 
 def num(v, fmt: str = ".3g") -> str:
