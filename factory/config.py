@@ -239,7 +239,7 @@ class DatasetConfig:
     n_scenes: int
     seed: int = 0
     scenes_per_shard: int = 4
-    compression: str = "lzf"  # of the shards' x, v, a_pre: lzf, gzip or none (factory.shards)
+    compression: str = "gzip"  # of the shards' x, v, a_pre: gzip, lzf or none (factory.shards)
     split: Split = field(default_factory=Split)
     grid: GridConfig = field(default_factory=GridConfig)
     material: MaterialConfig = field(default_factory=MaterialConfig)

@@ -10,6 +10,13 @@ while a non-blocking barrier waits for the others; nobody blocks on progress.
 Rerunning resumes: a shard whose sidecar record matches this config and whose file has the
 recorded size and sha256 is skipped; missing or damaged shards are redone. Rank 0 writes
 `dataset.json` atomically at the end from the records gathered from every rank.
+
+Before any compute (`factory.resources`): the largest scene the config allows must fit the
+per-rank memory limit (`--max-scene-memory`), else one line names the keys that drive it and
+nothing is written; rank 0 prints the dataset's estimated disk size and work. On SIGTERM or
+SIGUSR1 (`swatch.signals`) each rank abandons its shard at the next scene boundary (nothing of
+it is written), completed shards are kept, no dataset.json is written, and the command exits
+75; rerunning it resumes.
 """
 
 from __future__ import annotations
@@ -24,68 +31,17 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
+from factory import resources
 from factory import shards as sh
 from factory.config import ConfigError, DatasetConfig, load_config, sample_scene
+from swatch import h5safe, signals
+from swatch.errors import DiskFullError, disk_full, human_bytes
 from swatch.mpi import WorkCounter, abort_on_error, collective_error, rank_env_threads, world
+from swatch.progress import SharedProgress
+from swatch.resources import MemoryLimit, memory_limit
 
-
-class Progress:
-    """Scenes done across ranks, shown by rank 0 as a tqdm bar without blocking anyone.
-
-    Other ranks post one small non-blocking message per scene (`isend`, completed at the end)
-    and a final `None`; rank 0, which also works, drains them with `Iprobe` between its own
-    scenes and, once its work is done, until every rank has said it is finished. All messages
-    share one tag, so MPI's non-overtaking order delivers a rank's counts before its `None`.
-    """
-
-    TAG = 23
-
-    def __init__(self, comm: MPI.Comm, total: int, enabled: bool, desc: str):
-        self.comm = comm.Dup()
-        self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
-        self.done, self.finished, self.bar, self._reqs = 0, 0, None, []
-        if self.rank == 0 and enabled:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, unit="scene", desc=desc, file=sys.stderr,
-                            dynamic_ncols=True, smoothing=0.05)
-
-    def add(self, n: int = 1) -> None:
-        if self.rank == 0:
-            self._count(n)
-            self.poll()
-        else:
-            self._reqs.append(self.comm.isend(n, dest=0, tag=self.TAG))
-
-    def _count(self, n: int) -> None:
-        self.done += n
-        if self.bar is not None:
-            self.bar.update(n)
-
-    def poll(self) -> None:
-        """Rank 0: take every message that has arrived (counts, and ranks that finished)."""
-        st = MPI.Status()
-        while self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=self.TAG, status=st):
-            n = self.comm.recv(source=st.Get_source(), tag=self.TAG)
-            if n is None:
-                self.finished += 1
-            else:
-                self._count(n)
-
-    def finish(self) -> None:
-        """Collective: other ranks report done; rank 0 keeps the bar live until all have."""
-        if self.rank == 0:
-            while True:
-                self.poll()
-                if self.finished == self.size - 1:
-                    break
-                time.sleep(0.02)
-            if self.bar is not None:
-                self.bar.close()
-        else:
-            self._reqs.append(self.comm.isend(None, dest=0, tag=self.TAG))
-            MPI.Request.Waitall(self._reqs)
-        self.comm.Free()
+#: the progress bar used to live here; it is shared by every dynamic stage now
+Progress = SharedProgress
 
 
 @dataclass
@@ -167,41 +123,81 @@ def _prepare(out: Path, config: DatasetConfig, overwrite: bool) -> str | None:
     return None
 
 
-def shard_order(config: DatasetConfig) -> list[int]:
-    """Shards by decreasing estimated cost (vertices x steps), the order they are handed out.
+def shard_order(config: DatasetConfig, plan: resources.DatasetPlan | None = None
+                ) -> list[int]:
+    """Shards by decreasing estimated cost (vertex-substeps), the order they are handed out.
 
     Largest-first dynamic handout keeps the tail short when scene sizes vary 30-fold; the
     order only changes who computes what, never what is written.
     """
-    cost = [0] * config.n_shards
-    for i in range(config.n_scenes):
-        s = sample_scene(config, config.seed, i)
-        cost[config.shard_of(i)] += s.rows * s.cols * s.n_steps
+    if plan is None:
+        plan = resources.plan(config, sample_all(config))
+    cost = plan.shard_cost
     return sorted(range(config.n_shards), key=lambda k: (-cost[k], k))
 
 
+def sample_all(config: DatasetConfig) -> list:
+    """Every scene of the dataset, in index order (a pure function of the config)."""
+    return [sample_scene(config, config.seed, i) for i in range(config.n_scenes)]
+
+
+def _space_warning(out: Path, need: int) -> str | None:
+    """A warning when the estimate exceeds the free space where the dataset goes."""
+    import shutil
+
+    probe = out if out.exists() else out.parent
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    try:
+        free = shutil.disk_usage(probe).free
+    except OSError:
+        return None
+    if need > free:
+        return (f"warning: the dataset needs about {human_bytes(need)}, {probe} has "
+                f"{human_bytes(free)} free: generation will stop when the disk is full "
+                "(completed shards are kept; rerun after freeing space)")
+    return None
+
+
 def generate(config: DatasetConfig, out: str | Path, comm: MPI.Comm, *, progress: bool = True,
-             overwrite: bool = False) -> GenerateResult:
-    """Generate (or resume) the dataset of `config` into `out` on all ranks of `comm`."""
+             overwrite: bool = False, limit: MemoryLimit | None = None, log=None
+             ) -> GenerateResult:
+    """Generate (or resume) the dataset of `config` into `out` on all ranks of `comm`.
+
+    Collective. Raises `resources.ResourceError` (before anything is written) when the largest
+    scene would not fit `limit` (default: `swatch.resources.memory_limit`), and
+    `swatch.signals.Preempted` on every rank when a stop signal ended the run early. `log`
+    (rank 0) receives the estimate line.
+    """
     out = Path(out)
     rank = comm.Get_rank()
     t_start = time.perf_counter()
+    if limit is None:
+        limit = memory_limit(comm, None, "--max-scene-memory")
+    resources.check_scene_memory(config, limit)  # every rank alike, before any file exists
+    scenes = sample_all(config)
+    plan = resources.plan(config, scenes)
     err = _prepare(out, config, overwrite) if rank == 0 else None
     err = comm.bcast(err, root=0)
     if err:
         raise sh.DatasetError(err)
+    if rank == 0 and log is not None:
+        log(plan.describe(config.compression, comm.Get_size()))
+        warn = _space_warning(out, plan.disk_bytes)
+        if warn:
+            log(warn)
 
     times = sh.ShardTimes()
     check = 0.0
-    records, built, skipped, n_sim = [], 0, 0, 0
-    progress_ = Progress(comm, config.n_scenes, progress, config.name)
+    records, built, skipped, n_sim, written = [], 0, 0, 0, []
+    progress_ = SharedProgress(comm, config.n_scenes, progress, config.name)
     work = WorkCounter(comm, config.n_shards)  # swatch.mpi.dynamic_items' handout, unrolled
 
     def on_scene(_index: int) -> None:
         progress_.add(1)
 
-    order = shard_order(config)
-    while (k := work.next()) < config.n_shards:
+    order = shard_order(config, plan)
+    while (k := work.next(stop=bool(signals.requested()))) < config.n_shards:
         shard = order[k]
         t0 = time.perf_counter()
         rec = sh.completed_shard(out, config, shard)
@@ -211,10 +207,18 @@ def generate(config: DatasetConfig, out: str | Path, comm: MPI.Comm, *, progress
             skipped += 1
             progress_.add(n)
         else:
-            scenes = [sample_scene(config, config.seed, i) for i in config.shard_range(shard)]
-            rec = sh.build_shard(out, config, shard, scenes, times, on_scene)
+            try:
+                rec = sh.build_shard(out, config, shard,
+                                     [scenes[i] for i in config.shard_range(shard)], times,
+                                     on_scene, stop=signals.requested)
+            except DiskFullError as exc:  # say what the rest of the dataset needs
+                raise disk_full(out / sh.shard_name(shard), exc,
+                                need=max(plan.disk_bytes - _bytes_in(out), 0)) from None
+            if rec is None:  # abandoned on a stop request: nothing of it was written
+                continue
             built += 1
             n_sim += n
+            written.append(rec["name"])
         records.append(rec)
     # the tail: rank 0 keeps its bar live while the others finish (dynamic_items would block
     # rank 0 in the counter's closing barrier instead)
@@ -222,21 +226,37 @@ def generate(config: DatasetConfig, out: str | Path, comm: MPI.Comm, *, progress
     work.free()
 
     stats = (built, skipped, n_sim, times.simulate, times.write, check)
-    gathered = comm.gather((records, stats), root=0)
+    gathered = comm.gather((records, stats, written), root=0)
     summary = None
     if rank == 0:
-        meta = sh.dataset_meta(config, [r for recs, _ in gathered for r in recs])
-        sh.write_json_atomic(out / sh.META_NAME, meta)
-        tot = np.sum([st for _, st in gathered], axis=0)
+        recs = [r for part, _, _ in gathered for r in part]
+        tot = np.sum([st for _, st, _ in gathered], axis=0)
         summary = dict(n_shards=config.n_shards, built=int(tot[0]), skipped=int(tot[1]),
                        simulated_scenes=int(tot[2]), simulate_seconds=float(tot[3]),
                        write_seconds=float(tot[4]), check_seconds=float(tot[5]),
-                       busy_per_rank=[float(st[3] + st[4]) for _, st in gathered],
-                       accepted=meta["counts"]["accepted"],
-                       rejected=meta["counts"]["rejected"])
+                       busy_per_rank=[float(st[3] + st[4]) for _, st, _ in gathered],
+                       accepted=sum(len(r["scenes"]) for r in recs),
+                       rejected=sum(len(r["rejected"]) for r in recs),
+                       complete=len(recs) == config.n_shards,
+                       written=sorted(n for _, _, w in gathered for n in w))
+        if summary["complete"]:
+            meta = sh.dataset_meta(config, recs)
+            sh.write_json_atomic(out / sh.META_NAME, meta)
     summary = comm.bcast(summary, root=0)
+    for name in summary.pop("written"):  # shards this run wrote: no rank needs to probe them
+        h5safe.trust(out / name)
+    if not summary.pop("complete"):
+        done = summary["built"] + summary["skipped"]
+        raise signals.Preempted(
+            f"{done} of {config.n_shards} shards of {out} complete and kept ({summary['built']} "
+            f"written by this run), the shards in progress abandoned, no {sh.META_NAME} yet; "
+            f"rerun the same command to resume", signals.agreed(comm))
     wall = comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX)
     return GenerateResult(path=out, wall=wall, **summary)
+
+
+def _bytes_in(out: Path) -> int:
+    return sum(p.stat().st_size for p in out.glob("shard-*.h5") if p.is_file())
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -256,6 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override the config's scenes_per_shard")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a dataset in DIR that was generated from a different config")
+    p.add_argument("--max-scene-memory", default=None, metavar="SIZE",
+                   help="refuse a config whose largest scene needs more working memory than "
+                        "SIZE per rank (e.g. 8G, or 80%% of this rank's share of the node; "
+                        "default 50%%)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON")
     return p
@@ -275,11 +299,16 @@ def main(argv: list[str] | None = None) -> int:
     rank_env_threads()
     comm = world()
     rank = comm.Get_rank()
+    say = print if rank == 0 and not args.json else None
     with abort_on_error(comm):
-        try:
+        try:  # bad input every rank sees alike: rank 0 says it once
             cfg = effective_config(args.config, args.seed, args.scenes, args.scenes_per_shard)
+            limit = memory_limit(comm, args.max_scene_memory, "--max-scene-memory")
+        except ValueError as e:  # a config key, or the --max-scene-memory value
+            return collective_error(comm, "generate", e)
+        try:
             res = generate(cfg, args.out, comm, progress=not args.no_progress,
-                           overwrite=args.overwrite)
+                           overwrite=args.overwrite, limit=limit, log=say)
         except (ConfigError, sh.DatasetError) as e:  # the same on every rank
             return collective_error(comm, "generate", e)
         if rank == 0:

@@ -8,16 +8,18 @@ as an attribute plus `scene_json`. Root attributes: `format_version`, `config` (
 
 Shards are byte-identical whatever rank wrote them: fixed HDF5 format bounds (`libver`), no
 object timestamps (`track_times=False`), creation order tracked, fixed chunk shapes (a function of
-the array shape only) and fixed filters (shuffle + gzip level 1). A shard is written under a
-temporary name, hashed, renamed, and only then gets its sidecar record `shard-00000.json`, so
-after a kill every shard with a matching sidecar is known complete.
+the array shape only) and fixed filters (shuffle + deflate level 1 by default: every HDF5 build
+reads it, `h5dump` included). A shard is built in memory (HDF5's core driver), written under a
+temporary name by `swatch.atomic` (a full disk is one clean error there, where HDF5 itself was
+seen to crash), renamed, and only then gets its sidecar record `shard-00000.json`, so after a
+kill every shard with a matching sidecar is known complete. Reading a shard this process did
+not write goes through `swatch.h5safe` first (a child process opens it).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -30,17 +32,29 @@ import numpy as np
 from factory.config import FORMAT_VERSION, DatasetConfig, load_config
 from factory.scene import Scene
 from factory.solver import Physics, SolverError, simulate
-from swatch.atomic import sha256_file, write_json_atomic  # noqa: F401 (re-exported)
+from swatch import h5safe
+from swatch.atomic import (  # noqa: F401 (re-exported)
+    hdf5_image,
+    sha256_bytes,
+    sha256_file,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 
 LIBVER = ("v110", "v110")
-GZIP_LEVEL = 1  # shuffled float32 physics compresses ~20% at any level; level 1 is 3x faster
-#: `compression` of a dataset config -> h5py filter options for the (frames, V, 3) arrays.
-#: Measured on train.toml scenes (shuffled float32): gzip 1 stores 82% of the raw bytes at
-#: ~60 MB/s, lzf 86% at ~120 MB/s, none 100% at ~400 MB/s (HDF5's share of generation time
-#: 17% / 8% / 3%). lzf is the default; gzip for HDF5 readers without h5py's lzf filter.
+#: Shuffled float32 physics compresses ~20% at any deflate level. Measured on 12 train.toml
+#: scenes (x, v, a_pre written in one process, best of 3; docs/performance.md): level 1 81.3% of
+#: the raw bytes at 59 MB/s, level 2 81.1% at 57, level 4 80.4% at 50, level 6 80.0% at 37;
+#: without shuffle 89.7% at 39 MB/s. Level 1 with shuffle is the fastest and nearly the smallest.
+GZIP_LEVEL = 1
+#: `compression` of a dataset config -> h5py filter options for the (frames, V, 3) arrays:
+#: gzip (deflate + shuffle, the default: in every HDF5 build), lzf (h5py's own filter 32000:
+#: 1.8x faster to write, 86% of raw, but only h5py reads it), none.
 COMPRESSION = {"lzf": {"compression": "lzf", "shuffle": True},
                "gzip": {"compression": "gzip", "compression_opts": GZIP_LEVEL, "shuffle": True},
                "none": {}}
+#: chunk size: 16 KiB chunks stored 83.4% at the same speed, 256 KiB and 1 MiB 80% but 20%
+#: slower to write (same measurement)
 CHUNK_BYTES = 1 << 16
 META_NAME = "dataset.json"
 
@@ -121,14 +135,14 @@ def _chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
     return (max(1, min(shape[0], CHUNK_BYTES // max(per_frame, 1))), *shape[1:])
 
 
-def _put(group: h5py.Group, name: str, data: np.ndarray, compression: str = "lzf") -> None:
+def _put(group: h5py.Group, name: str, data: np.ndarray, compression: str = "gzip") -> None:
     kw: dict[str, Any] = {"track_times": False}
     if data.ndim == 3 and data.size:
         kw.update(chunks=_chunks(data.shape), **COMPRESSION[compression])
     group.create_dataset(name, data=data, **kw)
 
 
-def _write_scene(scenes: h5py.Group, traj, gt_max: float, compression: str = "lzf") -> None:
+def _write_scene(scenes: h5py.Group, traj, gt_max: float, compression: str = "gzip") -> None:
     s = traj.scene
     strain = dict(getattr(traj, "strain", {}) or {})
     g = scenes.create_group(scene_key(s.index), track_order=True)
@@ -162,30 +176,33 @@ class ShardTimes:
 
 
 def build_shard(out_dir: str | Path, config: DatasetConfig, shard: int, scenes: list[Scene],
-                times: ShardTimes | None = None, on_scene=None) -> dict:
+                times: ShardTimes | None = None, on_scene=None, stop=None) -> dict | None:
     """Simulate `scenes` (in index order) into `shard-<shard>.h5`; return its sidecar record.
 
     Unstable scenes (`SolverError`) are recorded under `rejected` with the reason and left
-    out of the file. The shard is written under a temporary name, renamed when complete, and
-    then its sidecar `shard-<shard>.json` is written (atomically).
+    out of the file. The shard is built in memory, written under a temporary name and renamed
+    when complete, and then its sidecar `shard-<shard>.json` is written (atomically). `stop`
+    (a callable) is asked before each scene: once true, the shard is abandoned (nothing is
+    written) and None is returned.
     """
     out_dir = Path(out_dir)
     times = times if times is not None else ShardTimes()
-    first, stop = config.shard_range(shard).start, config.shard_range(shard).stop
+    first, stop_ = config.shard_range(shard).start, config.shard_range(shard).stop
     final = out_dir / shard_name(shard)
-    tmp = out_dir / f".{shard_name(shard)}.{os.getpid()}.tmp"
     accepted, rejected, activity = [], [], []
-    t0 = time.perf_counter()
-    f = h5py.File(tmp, "w", libver=LIBVER, track_order=True)
-    try:
+
+    def build(f: h5py.File) -> None:
+        t0 = time.perf_counter()
         f.attrs["format_version"] = FORMAT_VERSION
         f.attrs["config"] = config_json(config)
         f.attrs["shard"] = shard
         f.attrs["first"] = first
-        f.attrs["stop"] = stop
+        f.attrs["stop"] = stop_
         grp = f.create_group("scenes", track_order=True)
         times.write += time.perf_counter() - t0
         for s in scenes:
+            if stop is not None and stop():
+                raise _Abandoned
             t0 = time.perf_counter()
             try:
                 traj = simulate(s)
@@ -204,28 +221,29 @@ def build_shard(out_dir: str | Path, config: DatasetConfig, shard: int, scenes: 
                 _write_scene(grp, traj, gt_max, config.compression)
                 accepted.append(s.index)
                 times.write += time.perf_counter() - t1
+            del traj
             if on_scene is not None:
                 on_scene(s.index)
-        t0 = time.perf_counter()
         f.attrs["rejected"] = json.dumps(rejected, sort_keys=True)
-        f.close()
-        f = None
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        digest = sha256_file(tmp)
-        size = tmp.stat().st_size
-        os.replace(tmp, final)
-        record = {"name": final.name, "shard": shard, "first": first, "stop": stop,
-                  "sha256": digest, "size": size, "scenes": accepted, "rejected": rejected,
-                  "strain_limit": activity, "config_sha256": config_sha256(config)}
-        write_json_atomic(out_dir / sidecar_name(shard), record)
-        times.write += time.perf_counter() - t0
-        return record
-    finally:
-        if f is not None:
-            f.close()
-        if tmp.exists():
-            tmp.unlink()
+
+    try:
+        image = hdf5_image(build, libver=LIBVER, track_order=True)
+    except _Abandoned:
+        return None
+    t0 = time.perf_counter()
+    write_bytes_atomic(final, image)
+    h5safe.trust(final)
+    record = {"name": final.name, "shard": shard, "first": first, "stop": stop_,
+              "sha256": sha256_bytes(image), "size": len(image), "scenes": accepted,
+              "rejected": rejected, "strain_limit": activity,
+              "config_sha256": config_sha256(config)}
+    write_json_atomic(out_dir / sidecar_name(shard), record)
+    times.write += time.perf_counter() - t0
+    return record
+
+
+class _Abandoned(Exception):
+    """A shard given up at a scene boundary on a stop request (nothing of it is written)."""
 
 
 def completed_shard(out_dir: str | Path, config: DatasetConfig, shard: int) -> dict | None:
@@ -289,7 +307,7 @@ def strain_limit_summary(per_scene: list[dict]) -> dict:
 
 
 def write_dummy_dataset(path: str | Path, scenes: list[Scene], scenes_per_shard: int = 2,
-                        name: str = "dummy", compression: str = "lzf") -> Dataset:
+                        name: str = "dummy", compression: str = "gzip") -> Dataset:
     """Simulate the given (small) scenes with the real solver into a real dataset at `path`.
 
     Scene k of the list becomes scene index k (its `index` field is set to k), so later
@@ -383,7 +401,10 @@ class Dataset:
             size = path.stat().st_size
             if info.size and size != info.size:
                 raise OSError(f"size {size} bytes, dataset.json records {info.size}")
+            h5safe.check(path, "shard")  # a file this process did not write: a child reads it
             return h5py.File(path, "r")
+        except h5safe.UnsafeFileError:
+            raise
         except (OSError, KeyError) as exc:
             raise DatasetError(f"{path}: cannot be read ({exc}); check with `swatch verify "
                                f"{self.path}` and rerun `swatch generate` on the same config "
@@ -434,6 +455,10 @@ def verify_shard(root: Path, info: ShardInfo, config: DatasetConfig, deep: bool 
     digest = sha256_file(path)
     if digest != info.sha256:
         return f"{info.name}: altered (sha256 {digest[:12]}..., expected {info.sha256[:12]}...)"
+    try:  # a crash or a link out of the file, in a child process, names the file
+        h5safe.check(path, "shard")
+    except h5safe.UnsafeFileError as e:
+        return f"{info.name}: unsafe ({str(e).removeprefix(str(path) + ': ')})"
     if deep:
         try:
             with h5py.File(path, "r") as f:

@@ -4,7 +4,9 @@ Stages take a communicator argument; `world()` is only called at the command-lin
 failure on one rank must end the whole job with that rank's message, never a hang: every
 command runs under `abort_on_error`, which prints the traceback tagged with the rank and calls
 `Abort`. Work is handed out dynamically through a one-sided atomic counter (`WorkCounter`), so
-a rank that finishes early simply takes the next item: no master rank idles.
+a rank that finishes early simply takes the next item: no master rank idles. A stop request
+(`swatch.signals`) closes the counter, so every rank's next request ends its loop at a unit
+boundary: ranks stop together without a collective in the middle of their work.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from collections.abc import Iterator
 from mpi4py import MPI
 
 from swatch.errors import one_line
+from swatch.signals import Preempted
 
 #: seconds between printing a rank's error and aborting the job
 ABORT_GRACE = 1.0
@@ -38,7 +41,7 @@ def abort_on_error(comm: MPI.Comm) -> Iterator[None]:
     """
     try:
         yield
-    except SystemExit:
+    except (SystemExit, Preempted):  # Preempted is raised on every rank alike (collective)
         raise
     except BaseException as exc:  # noqa: BLE001 - any failure must end all ranks
         if comm.Get_size() == 1:
@@ -100,14 +103,17 @@ class WorkCounter:
         self.comm = comm.Dup()
         self.n_items = n_items
         self._value = 0
+        self.closed = False
         self._lock = threading.Lock()
         self._thread = None
         if self.comm.Get_rank() == 0 and self.comm.Get_size() > 1:
             self._thread = threading.Thread(target=self._serve, args=(poll,), daemon=True)
             self._thread.start()
 
-    def _take(self) -> int:
+    def _take(self, close: bool = False) -> int:
         with self._lock:
+            if close and self._value < self.n_items:
+                self._value, self.closed = self.n_items, True
             v = self._value
             if v < self.n_items:
                 self._value += 1
@@ -121,18 +127,19 @@ class WorkCounter:
         while done < self.comm.Get_size() - 1:
             if self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=self._REQ, status=status):
                 src = status.Get_source()
-                self.comm.recv(source=src, tag=self._REQ)
-                v = self._take()
+                close = self.comm.recv(source=src, tag=self._REQ)
+                v = self._take(close=bool(close))
                 self.comm.send(v, dest=src, tag=self._REP)
                 if v >= self.n_items:
                     done += 1
             else:
                 time.sleep(poll)
 
-    def next(self) -> int:
+    def next(self, stop: bool = False) -> int:
+        """The next item index (>= n_items: none left); `stop` closes the counter first."""
         if self.comm.Get_rank() == 0:
-            return self._take()
-        self.comm.send(None, dest=0, tag=self._REQ)
+            return self._take(close=stop)
+        self.comm.send(bool(stop), dest=0, tag=self._REQ)
         return int(self.comm.recv(source=0, tag=self._REP))
 
     def free(self) -> None:
@@ -142,11 +149,14 @@ class WorkCounter:
         self.comm.Free()
 
 
-def dynamic_items(comm: MPI.Comm, n_items: int) -> Iterator[int]:
-    """Yield the item indices this rank takes, handed out dynamically across ranks."""
+def dynamic_items(comm: MPI.Comm, n_items: int, stop=None) -> Iterator[int]:
+    """Yield the item indices this rank takes, handed out dynamically across ranks.
+
+    `stop` (a callable, e.g. `swatch.signals.requested`) is asked before each request; once it
+    is true on any rank, no rank gets another item (the caller sees fewer items done)."""
     counter = WorkCounter(comm, n_items)
     while True:
-        i = counter.next()
+        i = counter.next(stop=bool(stop and stop()))
         if i >= n_items:
             break
         yield i

@@ -33,10 +33,10 @@ def ds(tmp_path_factory):
                                   scenes_per_shard=2)
 
 
-@pytest.mark.parametrize("compression", ["gzip", "none"])
+@pytest.mark.parametrize("compression", ["lzf", "none"])
 def test_every_compression_stores_the_same_data(ds, tmp_path, compression):
     """The `compression` key changes the filter, never the numbers (and sizes order as
-    measured: none > lzf > gzip)."""
+    measured: none > lzf > gzip, the default)."""
     other = sh.write_dummy_dataset(tmp_path / compression, SCENES, scenes_per_shard=2,
                                    compression=compression)
     with h5py.File(other.path / "shard-00000.h5", "r") as f:
@@ -47,7 +47,7 @@ def test_every_compression_stores_the_same_data(ds, tmp_path, compression):
         for name in ("x", "v", "a_pre", "rest", "pinned"):
             assert np.array_equal(getattr(a, name), getattr(b, name))
     size = {d: sum(s.size for s in d.shards) for d in (ds, other)}
-    assert (size[other] > size[ds]) == (compression == "none")
+    assert size[other] > size[ds]
     with pytest.raises(ValueError, match="compression"):
         load_config({"name": "x", "n_scenes": 1, "compression": "zstd"})
 
@@ -65,7 +65,7 @@ def test_layout_read_back_with_h5py(ds):
         frames, V = s.n_frames, s.rows * s.cols
         for name in ("x", "v", "a_pre"):
             assert g[name].shape == (frames, V, 3) and g[name].dtype == np.float32
-            assert g[name].compression == "lzf" and g[name].shuffle  # the default
+            assert g[name].compression == "gzip" and g[name].shuffle  # the default: deflate
             assert g[name].chunks[1:] == (V, 3)  # chunked by whole frames
         assert g["rest"].shape == (V, 3)
         assert g["pinned"].shape == (V,) and g["pinned"].dtype == bool
