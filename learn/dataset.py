@@ -10,6 +10,13 @@ is bit-identical for 1, 2 or 4 ranks, and writes features.json and stats.json at
 
 A rerun skips feature shards whose recorded options (feature set, target, sampling, splits and
 the source shard's sha256) match, and redoes the rest; `--force` redoes everything.
+
+Before any compute the pass bounds a feature shard's working memory (rows x (features x 4 +
+25) bytes, held twice while a shard is assembled, plus its scenes' states) from the dataset
+config's ranges and refuses, naming `--max-per-scene` and `--every`, what would not fit the
+per-rank limit (`--max-memory`). On SIGTERM or SIGUSR1 (`swatch.signals`) ranks finish the
+shard they are on, completed feature shards are kept, features.json and stats.json are not
+written, and the command exits 75; rerunning it resumes.
 """
 
 from __future__ import annotations
@@ -21,7 +28,6 @@ import sys
 import time
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from learn import featfiles
@@ -46,6 +52,49 @@ class PassError(RuntimeError):
     """The feature pass cannot run as asked; the message says what to change."""
 
 
+#: bytes per feature row besides its features: Y float32 (12) and the ids (scene, frame,
+#: vertex int32, split uint8: 13)
+ROW_EXTRA_BYTES = 25
+#: a shard's rows are held as per-scene parts, then concatenated, then as the in-memory HDF5
+#: image and its copy: about four times their size at the peak
+ROW_COPIES = 4
+
+
+def rows_memory(n_rows: int, n_features: int) -> int:
+    """Working bytes of a feature shard of `n_rows` rows of `n_features` features."""
+    return ROW_COPIES * int(n_rows) * (4 * int(n_features) + ROW_EXTRA_BYTES)
+
+
+def check_pass_memory(ds, fs: FeatureSet, target: str, every: int,
+                      max_per_scene: int | None, limit) -> int:
+    """Refuse (PassError naming --max-per-scene / --every) a pass whose largest feature shard
+    would not fit `limit`: its scenes at the largest size the dataset config allows."""
+    from factory.resources import worst_scene
+    from factory.scene import Scene
+
+    w = worst_scene(ds.config)
+    t = parse_target(target)
+    probe = Scene(rows=w.rows, cols=w.cols, n_steps=w.n_steps, save_every=w.save_every)
+    frames = len(valid_frames(t, probe, w.n_frames, every))
+    per_scene = frames * w.rows * w.cols
+    if max_per_scene is not None:
+        per_scene = min(per_scene, int(max_per_scene))
+    n_rows = per_scene * w.per_shard
+    need = rows_memory(n_rows, fs.n_features) + 36 * w.n_frames * w.rows * w.cols
+    if need > limit.bytes:
+        from swatch.errors import human_bytes
+
+        fit = max(1, int(limit.bytes // (w.per_shard * ROW_COPIES
+                                         * (4 * fs.n_features + ROW_EXTRA_BYTES))))
+        raise PassError(
+            f"--max-per-scene: a feature shard of {ds.path} would hold up to {n_rows} rows "
+            f"({w.per_shard} scenes of up to {per_scene} rows: {frames} frames x {w.rows * w.cols}"
+            f" vertices) x {fs.n_features} features x 4 bytes, about {human_bytes(need)} of "
+            f"working memory, more than the limit of {limit}: pass --max-per-scene {fit} or "
+            f"less, or a larger --every")
+    return need
+
+
 # ============================================================================ per scene
 def scene_rows(sd, fs: FeatureSet, target: str, every: int, max_per_scene: int | None,
                include_pinned: bool, split_code: int, split_seed: int) -> dict[str, np.ndarray]:
@@ -55,6 +104,12 @@ def scene_rows(sd, fs: FeatureSet, target: str, every: int, max_per_scene: int |
     V = sd.x.shape[1]
     verts = np.arange(V) if include_pinned else np.flatnonzero(~np.asarray(sd.pinned, bool))
     n_all = len(frames) * len(verts)
+    n_keep = n_all if max_per_scene is None else min(n_all, max_per_scene)
+    if _LIMIT["bytes"] and rows_memory(n_keep, fs.n_features) > _LIMIT["bytes"]:
+        raise PassError(f"--max-per-scene: scene {sd.index} alone gives {n_keep} rows x "
+                        f"{fs.n_features} features x 4 bytes, more than the memory limit "
+                        f"({_LIMIT['bytes']} bytes per rank, --max-memory): pass "
+                        f"--max-per-scene or a larger --every")
     if max_per_scene is not None and n_all > max_per_scene:
         rng = np.random.default_rng([split_seed, int(sd.index), 4])
         pick = np.sort(rng.choice(n_all, size=max_per_scene, replace=False))
@@ -76,17 +131,21 @@ def feature_shard_name(shard_name: str, position: int) -> str:
     return featfiles.shard_name(int(m.group(1)) if m else position)
 
 
+#: the memory limit of the running pass, for the per-scene backstop in `scene_rows`
+_LIMIT = {"bytes": 0}
+
+
 def _existing(path: Path, options: str) -> dict | None:
     """The index entry of a finished feature shard written with these options, else None."""
     if not path.is_file():
         return None
     try:
-        with h5py.File(path, "r") as f:
+        with featfiles.open_shard(path) as f:
             if f.attrs.get("options") != options:
                 return None
             sc = f["scene"][()]
             sp = f["split"][()]
-    except (OSError, KeyError):
+    except (OSError, KeyError):  # damaged, or refused by the child-process check: redo it
         return None
     return {"name": path.name, "n": int(sc.shape[0]), "sha256": featfiles.sha256_file(path),
             "scenes": sorted({int(s) for s in np.unique(sc)}),
@@ -146,10 +205,11 @@ def process_shard(ds, info, position: int, out: Path, opts: dict, force: bool,
 # ============================================================================ the pass
 def prepare(dataset: str | Path, set_name: str = DEFAULT_SET, target: str = "a_pre",
             every: int = 1, max_per_scene: int | None = None, split_fractions=None,
-            split_seed: int = 0, include_pinned: bool = False):
+            split_seed: int = 0, include_pinned: bool = False, limit=None):
     """Check the request and open the dataset (no communication: every rank does the same).
 
-    Returns (dataset, feature set, options dict). Raises a clear error for bad input.
+    Returns (dataset, feature set, options dict). Raises a clear error for bad input, and for
+    a pass whose largest feature shard would not fit `limit` (a `MemoryLimit`, if given).
     """
     from factory.shards import Dataset
 
@@ -167,6 +227,9 @@ def prepare(dataset: str | Path, set_name: str = DEFAULT_SET, target: str = "a_p
     if hasattr(split_fractions, "keys"):
         split_fractions = {k: split_fractions[k] for k in split_fractions.keys()}
     fr = check_fractions(split_fractions)
+    if limit is not None:
+        check_pass_memory(ds, fs, target, every, max_per_scene, limit)
+        _LIMIT["bytes"] = int(limit.bytes)
     opts = {"feature_set": fs.to_dict(), "target": target, "every": int(every),
             "max_per_scene": None if max_per_scene is None else int(max_per_scene),
             "include_pinned": bool(include_pinned),
@@ -175,13 +238,16 @@ def prepare(dataset: str | Path, set_name: str = DEFAULT_SET, target: str = "a_p
     return ds, fs, opts
 
 
-def execute(ds, fs: FeatureSet, opts: dict, out: str | Path, comm, force: bool = False
-            ) -> dict:
+def execute(ds, fs: FeatureSet, opts: dict, out: str | Path, comm, force: bool = False,
+            progress: bool = False) -> dict:
     """The collective part: shards handed out dynamically, stats merged on rank 0.
 
-    Every rank returns the stats dict (plus `_n_shards`, `_reused` for the summary line).
+    Every rank returns the stats dict (plus `_n_shards`, `_reused` for the summary line), or
+    raises `swatch.signals.Preempted` on every rank when a stop signal ended it early.
     """
+    from swatch import h5safe, signals
     from swatch.mpi import dynamic_items
+    from swatch.progress import SharedProgress
 
     out = Path(out)
     if comm.Get_rank() == 0:
@@ -196,12 +262,29 @@ def execute(ds, fs: FeatureSet, opts: dict, out: str | Path, comm, force: bool =
         recorded = {e["name"]: e["sha256"] for e in old.get("shards", [])}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         pass
-    mine = [process_shard(ds, shards[i], i, out, opts, force, recorded)
-            for i in dynamic_items(comm, len(shards))]
+    bar = SharedProgress(comm, len(shards), progress, "features", unit="shard")
+    mine = []
+    for i in dynamic_items(comm, len(shards), stop=signals.requested):
+        mine.append(process_shard(ds, shards[i], i, out, opts, force, recorded))
+        bar.add(1)
+    bar.finish()
     gathered = comm.gather(mine, root=0)
     stats = None
+    complete = True
     if comm.Get_rank() == 0:
         entries = sorted((e for part in gathered for e in part), key=lambda e: e["name"])
+        complete = len(entries) == len(shards)
+    complete, written = comm.bcast((complete, [e["name"] for e in entries if not e["reused"]]
+                                    if comm.Get_rank() == 0 else None), root=0)
+    for name in written:  # written in this run: no rank needs to probe them
+        h5safe.trust(out / name)
+    if not complete:
+        done = comm.bcast(len(entries) if comm.Get_rank() == 0 else None, root=0)
+        raise signals.Preempted(
+            f"{done} of {len(shards)} feature shards of {out} complete and kept, no "
+            "features.json / stats.json yet; rerun the same command to resume",
+            signals.agreed(comm))
+    if comm.Get_rank() == 0:
         reused = sum(e.pop("reused") for e in entries)
         splits = {s: [] for s in SPLITS}
         for i in ds.scene_indices:
@@ -222,10 +305,10 @@ def execute(ds, fs: FeatureSet, opts: dict, out: str | Path, comm, force: bool =
 def run_pass(dataset: str | Path, out: str | Path, comm, set_name: str = DEFAULT_SET,
              target: str = "a_pre", every: int = 1, max_per_scene: int | None = None,
              split_fractions=None, split_seed: int = 0, include_pinned: bool = False,
-             force: bool = False) -> dict:
+             force: bool = False, limit=None) -> dict:
     """The whole feature pass (collective); every rank returns the stats dict."""
     ds, fs, opts = prepare(dataset, set_name, target, every, max_per_scene, split_fractions,
-                           split_seed, include_pinned)
+                           split_seed, include_pinned, limit=limit)
     return execute(ds, fs, opts, out, comm, force)
 
 
@@ -267,6 +350,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also emit samples of pinned vertices (their motion is scripted)")
     p.add_argument("--force", action="store_true",
                    help="recompute every feature shard (default: reuse matching ones)")
+    p.add_argument("--max-memory", default=None, metavar="SIZE",
+                   help="refuse a pass whose largest feature shard needs more working memory "
+                        "than SIZE per rank (e.g. 4G, or 80%% of this rank's share of the "
+                        "node; default 50%%)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
@@ -283,21 +371,24 @@ def _fractions(text: str | None):
 
 def main(argv: list[str] | None = None) -> int:
     from swatch.mpi import abort_on_error, collective_error, rank_env_threads, world
+    from swatch.resources import memory_limit
 
     rank_env_threads()
     args = build_parser().parse_args(argv)
     comm = world()
     rank = comm.Get_rank()
     try:
+        limit = memory_limit(comm, args.max_memory, "--max-memory")  # collective
         ds, fs, opts = prepare(args.dataset, args.set_name, args.target, args.every,
                                args.max_per_scene, _fractions(args.split_fractions),
-                               args.split_seed, args.include_pinned)
+                               args.split_seed, args.include_pinned, limit=limit)
     except (ValueError, OSError, RuntimeError, KeyError) as exc:
         return collective_error(comm, "features", exc)  # the same on every rank
     with abort_on_error(comm):
         t0 = time.perf_counter()
         try:
-            stats = execute(ds, fs, opts, args.out, comm, args.force)
+            stats = execute(ds, fs, opts, args.out, comm, args.force,
+                            progress=not args.no_progress)
         except (FeatureError, PassError) as exc:
             if comm.Get_size() > 1:
                 raise  # one rank's data problem: abort_on_error names the rank and stops all

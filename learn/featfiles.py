@@ -9,14 +9,15 @@ Per shard: datasets `X` float32 `(n, F)`, `Y` float32 `(n, 3)`, `scene`, `frame`
 train-row count, mean and sum of squared deviations (float64, two-pass). Statistics of the
 whole directory are Chan et al.'s pairwise merge of the shard partials in shard order, so they
 are bit-identical for any number of ranks. Every file is written under a temporary name and
-renamed when complete.
+renamed when complete: a shard is built in memory and written by `swatch.atomic` (a full disk
+is one clean error naming the file, never a half-written shard). A shard this process did not
+write is opened only after `swatch.h5safe` has read it in a child process.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,7 +27,14 @@ import numba as nb
 import numpy as np
 
 from learn.features import SPLIT_CODE, SPLITS, FeatureSet, parse_target
-from swatch.atomic import sha256_file, write_json_atomic  # noqa: F401 (re-exported)
+from swatch import h5safe
+from swatch.atomic import (  # noqa: F401 (re-exported)
+    hdf5_image,
+    sha256_bytes,
+    sha256_file,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 
 FORMAT_VERSION = 1
 SHARD_RE = re.compile(r"^features-(\d{5,})\.h5$")
@@ -39,6 +47,13 @@ class FeatureFileError(RuntimeError):
 # ============================================================================ small helpers
 def shard_name(number: int) -> str:
     return f"features-{number:05d}.h5"
+
+
+def open_shard(path: str | Path) -> h5py.File:
+    """Open a feature shard for reading (through the child-process check unless this process
+    wrote it)."""
+    h5safe.check(path, "feature shard")
+    return h5py.File(path, "r")
 
 
 def training_checksum(shards: Sequence[dict]) -> str:
@@ -172,9 +187,9 @@ def write_shard_file(path: str | Path, X: np.ndarray, Y: np.ndarray, scene: np.n
         raise FeatureFileError(f"{path.name}: split must be ({n},) with codes 0/1/2")
     split = split.astype(np.uint8)
     part = partial_stats(X, Y, split == SPLIT_CODE["train"])
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     chunk_rows = max(1, min(n, (1 << 20) // max(1, 4 * X.shape[1])))
-    with h5py.File(tmp, "w") as f:
+
+    def build(f: h5py.File) -> None:
         f.attrs["format_version"] = FORMAT_VERSION
         f.attrs["feature_set"] = json.dumps(feature_set.to_dict(), sort_keys=True)
         f.attrs["target"] = target
@@ -189,13 +204,16 @@ def write_shard_file(path: str | Path, X: np.ndarray, Y: np.ndarray, scene: np.n
         g.attrs["n"] = part["n"]
         for k in ("x_mean", "x_m2", "y_mean", "y_m2"):
             g.create_dataset(k, data=part[k])
-    os.replace(tmp, path)
-    return {"name": path.name, "n": int(n), "sha256": sha256_file(path),
+
+    image = hdf5_image(build)
+    write_bytes_atomic(path, image)
+    h5safe.trust(path)
+    return {"name": path.name, "n": int(n), "sha256": sha256_bytes(image),
             "scenes": sorted({int(s) for s in np.unique(ids["scene"])})}
 
 
 def read_partial_stats(path: str | Path) -> dict:
-    with h5py.File(path, "r") as f:
+    with open_shard(path) as f:
         g = f["train_stats"]
         out = {"n": int(g.attrs["n"])}
         for k in ("x_mean", "x_m2", "y_mean", "y_m2"):
@@ -204,7 +222,7 @@ def read_partial_stats(path: str | Path) -> dict:
 
 
 def split_counts(path: str | Path) -> dict:
-    with h5py.File(path, "r") as f:
+    with open_shard(path) as f:
         sp = f["split"][()]
     return {s: int((sp == SPLIT_CODE[s]).sum()) for s in SPLITS}
 
@@ -271,7 +289,7 @@ def write_feature_shard(path: str | Path, X: np.ndarray, Y: np.ndarray, scene: n
     for p in sorted(out.iterdir()):
         if not SHARD_RE.match(p.name):
             continue
-        with h5py.File(p, "r") as f:
+        with open_shard(p) as f:
             fs = FeatureSet.from_dict(json.loads(f.attrs["feature_set"]))
             tg = str(f.attrs["target"])
             sc = None if p.name in known else f["scene"][()]
@@ -395,7 +413,7 @@ class FeatureData:
         code = SPLIT_CODE[split]
         rows = []
         for s in self.shards:
-            with h5py.File(self.path / s["name"], "r") as f:
+            with open_shard(self.path / s["name"]) as f:
                 rows.append(np.flatnonzero(f["split"][()] == code))
         sizes = np.array([len(r) for r in rows], dtype=np.int64)
         total = int(sizes.sum())
@@ -420,7 +438,7 @@ class FeatureData:
     def _read(self, sel, names: Sequence[str]) -> list[np.ndarray]:
         parts: dict[str, list[np.ndarray]] = {n: [] for n in names}
         for i, local in sel:
-            with h5py.File(self.path / self.shards[i]["name"], "r") as f:
+            with open_shard(self.path / self.shards[i]["name"]) as f:
                 lo, hi = int(local[0]), int(local[-1]) + 1
                 for n in names:
                     slab = f[n][lo:hi]

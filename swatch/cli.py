@@ -2,7 +2,9 @@
 
 Each stage module exposes `main(argv: list[str] | None) -> int` with its own argparse parser;
 this dispatcher only lists stages whose module is present, so `swatch --help` never shows a
-command that does not work.
+command that does not work. It also turns SIGTERM and SIGUSR1 into stop requests
+(`swatch.signals`): a stage that stops early on one exits with status 75 (`PREEMPTED`) after
+rank 0 has said what was kept.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import importlib
 import importlib.util
 import sys
 
+from swatch import signals
 from swatch.errors import EXPECTED_ERRORS, one_line
 
 #: subcommand -> (module, one-line help)
@@ -59,9 +62,18 @@ def main(argv: list[str] | None = None) -> int:
     if name not in cmds:
         print(f"swatch: unknown command {name!r}\n\n{usage(cmds)}", file=sys.stderr)
         return 2
+    signals.install()
     module = importlib.import_module(cmds[name][0])
     try:
         return int(module.main(rest) or 0)
+    except signals.Preempted as stop:  # raised on every rank alike, after the stage kept its work
+        from swatch.mpi import collective_exit, world
+
+        comm = world()
+        if comm.Get_rank() == 0:
+            print(f"swatch {name}: stopped by {stop.signal_name}: {stop} (exit status "
+                  f"{signals.PREEMPTED})", file=sys.stderr)
+        return collective_exit(comm, signals.PREEMPTED)
     except EXPECTED_ERRORS as exc:
         # Bad input (a wrong option value, a missing or damaged file, a model from elsewhere)
         # gets one clear line, not a traceback; SWATCH_DEBUG=1 shows the traceback. (Under
