@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from factory.config import ConfigError, DatasetConfig
-from swatch.errors import human_bytes
+from swatch.errors import CollectiveError, human_bytes
 from swatch.resources import MemoryLimit
 
 #: working bytes per (saved frame x vertex) of the scene being simulated: float64 x, v, a_pre
@@ -43,7 +43,7 @@ RECORD_BYTES = 2048
 SIZE_KEYS = ("grid.rows", "grid.cols", "time.n_steps", "time.save_every")
 
 
-class ResourceError(ConfigError):
+class ResourceError(ConfigError, CollectiveError):
     """A config (or options) would need more memory than allowed; names the keys to change."""
 
 

@@ -171,11 +171,16 @@ class MLPRegressor:
     def fit(self, X, Y, comm=None, stats: dict | None = None, *,
             checkpoint_dir: str | Path | None = None, threads: int | None = 1,
             on_epoch: Callable[[int, float], None] | None = None,
-            init_from: MLPRegressor | None = None) -> MLPRegressor:
+            init_from: MLPRegressor | None = None,
+            on_batch: Callable[[int, int, int], None] | None = None,
+            should_stop: Callable[[], int] | None = None) -> MLPRegressor:
         """Train; `checkpoint_dir` enables per-epoch checkpoints and resume; `on_epoch(epoch,
         train_mse)` is called on every rank after each epoch (logging, tests); `init_from` (a
         fitted MLP of the same shape) warm-starts the weights (fresh optimiser), as the
-        pushforward rounds of `swatch train` do."""
+        pushforward rounds of `swatch train` do. `on_batch(epoch, step, steps)` after every
+        batch (progress); `should_stop()` (collective, e.g. `swatch.signals.agreed`) after each
+        epoch's checkpoint: a non-zero answer raises `swatch.signals.Preempted` on every rank,
+        the checkpoint kept for the rerun."""
         X, Y = check_xy(X, Y)
         self._check()
         if threads:
@@ -239,6 +244,8 @@ class MLPRegressor:
                     for g in opt.param_groups:
                         g["lr"] = self._lr_at(epoch * steps + s, total)
                     opt.step()
+                    if on_batch is not None:
+                        on_batch(epoch, s, steps)
                 history.append(sse_epoch / (n_total * n_out))
                 if ckpt is not None:
                     _write_checkpoint(ckpt, comm, {
@@ -246,6 +253,12 @@ class MLPRegressor:
                         "epoch": epoch, "history": history, "fingerprint": fingerprint})
                 if on_epoch is not None:
                     on_epoch(epoch, history[-1])
+                if (should_stop is not None and epoch + 1 < int(self.epochs)
+                        and (sig := should_stop())):
+                    from swatch.signals import Preempted
+
+                    kept = f", checkpoint {ckpt} kept for the rerun" if ckpt else ""
+                    raise Preempted(f"epoch {epoch + 1} of {self.epochs} done{kept}", sig)
         finally:
             reducer.close()
         net.eval()
@@ -324,10 +337,11 @@ def _read_checkpoint(path: Path | None, comm) -> dict | None:
 
 def _write_checkpoint(path: Path, comm, state: dict) -> None:
     rank = 0 if comm is None else comm.Get_rank()
-    if rank == 0:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-        torch.save(state, tmp)
-        os.replace(tmp, path)
+    if rank == 0:  # serialised in memory, written atomically (a full disk: one clean line)
+        from swatch.atomic import write_bytes_atomic
+
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        write_bytes_atomic(path, buf.getvalue())
     if comm is not None and comm.Get_size() > 1:
         comm.Barrier()

@@ -11,6 +11,14 @@ Pickle is never loaded. Before any parser sees a weights file it must be a compl
 opcode 0x80 or any non-zip bytes), a truncated or altered file, and unknown skops types are
 refused with an error naming the file, before anything is deserialised. Weights are written
 first (temp name + rename), model.json last, so a reader never trusts a half-written model.
+
+model.json records the library versions the model was trained with (`libraries`). A k-NN or
+forest model (a skops document of scikit-learn objects) trained under another scikit-learn
+major.minor is refused: scikit-learn keeps no compatibility promise for its estimators' inner
+state across minor versions (e.g. 1.3 added a field to the tree node records), and a model
+that loads but predicts from misread state is worse than a refusal. Retrain, or install the
+recorded version; `SWATCH_ALLOW_SKLEARN_MISMATCH=1` loads it anyway with a warning. A model
+that records no versions (written before they were recorded) loads with a warning.
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import zipfile
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -59,6 +68,57 @@ def swatch_version() -> str:
         return metadata.version("swatch")
     except metadata.PackageNotFoundError:
         return "unknown"
+
+
+#: distributions whose versions model.json records
+LIBRARIES = ("numpy", "scikit-learn", "skops", "torch", "h5py", "numba", "mpi4py")
+
+
+def library_versions() -> dict:
+    """Installed versions of the libraries a model depends on (and Python's)."""
+    import platform
+
+    out = {"python": platform.python_version()}
+    for name in LIBRARIES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _major_minor(version: str | None) -> tuple[int, ...] | None:
+    try:
+        return tuple(int(t) for t in str(version).split(".")[:2])
+    except ValueError:
+        return None
+
+
+def check_sklearn_version(meta: dict, where) -> None:
+    """Refuse a skops model trained under another scikit-learn major.minor (see the module
+    docstring); warn when the model records no versions or the override is set."""
+    import sys
+
+    import sklearn
+
+    rec = (meta.get("libraries") or {}).get("scikit-learn")
+    have = sklearn.__version__
+    if rec is None:
+        print(f"swatch: warning: {where}: model.json records no scikit-learn version (a model "
+              f"from before versions were recorded); loading it under {have}", file=sys.stderr)
+        return
+    if _major_minor(rec) == _major_minor(have):
+        return
+    msg = (f"{where}: trained under scikit-learn {rec}, this is {have}: scikit-learn "
+           "estimators are not portable across major.minor versions (their inner state "
+           "changes), so this model could load and predict wrongly")
+    if os.environ.get("SWATCH_ALLOW_SKLEARN_MISMATCH"):
+        print(f"swatch: warning: {msg}; loading it anyway (SWATCH_ALLOW_SKLEARN_MISMATCH)",
+              file=sys.stderr)
+        return
+    raise ModelError(f"{msg}: refusing it. Retrain it with `swatch train`, or install "
+                     f"scikit-learn {'.'.join(map(str, _major_minor(rec) or ()))}.x "
+                     "(SWATCH_ALLOW_SKLEARN_MISMATCH=1 loads it at your own risk)")
 
 
 def make_estimator(kind: str, params: dict | None = None):
@@ -114,6 +174,7 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
         doc["feature_set"] = fs.to_dict()
     doc.update({
         "format_version": FORMAT_VERSION, "swatch_version": swatch_version(), "kind": kind,
+        "libraries": library_versions(),
         "params": estimator.get_params(), "n_features": int(estimator.n_features_in_),
         "n_outputs": int(estimator.n_outputs_),
         "weights": {"file": wname, "sha256": _sha256_bytes(data), "bytes": len(data)},
@@ -304,6 +365,8 @@ def load_model(path: str | Path, feature_set=None) -> LoadedModel:
         raise ModelError(f"{path / MODEL_JSON}: weights file {wname!r} is not the "
                          f"{meta['kind']} format {KINDS[meta['kind']][1]!r}")
     file = path / wname
+    if meta["kind"] in ("knn", "forest"):
+        check_sklearn_version(meta, path / MODEL_JSON)
     data = _read_weights(file, meta["weights"])
     try:
         est = _decode(meta["kind"], dict(meta["params"]), data, meta, file)

@@ -9,6 +9,15 @@ writes the directory. An MLP checkpoints every epoch to MODEL/checkpoint/, so re
 same command after a kill resumes where it stopped. Stability-oriented options: `--noise`
 (noisy states, physics labels) and, for the MLP, `--pushforward K` (states the model itself
 reaches in K steps, physics labels).
+
+Before loading, the rows each rank will hold (and, for k-NN and `--forest-rows all`, the rows
+gathered onto every rank) are checked against the per-rank memory limit (`--max-memory`);
+a run that would not fit is refused on one line naming `--max-rows`. Rank 0 shows progress
+(trees grown, epochs with their batches; `--no-progress` silences it). On SIGTERM or SIGUSR1
+(`swatch.signals`) a forest stops after its current round of trees and an MLP after its current
+epoch, their trees / checkpoint kept under MODEL/checkpoint/, and the command exits 75; the
+rerun resumes there. Linear, k-NN and spring fits are one unit: a stop during the data load
+abandons them (nothing written), one during the fit lets it finish.
 """
 
 from __future__ import annotations
@@ -24,6 +33,8 @@ import numpy as np
 
 from learn.scaling import allreduce_sum
 from learn.store import KINDS, LoadedModel, load_model, make_estimator, save_model
+from swatch import signals
+from swatch.errors import CollectiveError, human_bytes
 
 #: CLI flag -> (model kind, hyper-parameter name)
 _FLAGS = {
@@ -38,6 +49,34 @@ _FLAGS = {
     "batch_size": ("mlp", "batch_size"), "epochs": ("mlp", "epochs"),
     "schedule": ("mlp", "schedule"), "backend": ("mlp", "backend"),
 }
+
+
+def check_rows_memory(kind: str, params: dict, n_rows: int, n_features: int, size: int,
+                      limit) -> int:
+    """Refuse (CollectiveError naming --max-rows; every rank computes the same) a fit whose
+    rows would not fit the per-rank `limit`: each rank's share (X, Y float32 and a standardised
+    float64 copy), plus for k-NN every rank's copy of all rows (float32 gathered, float64
+    standardised, the KD-tree's index) and for a forest with rows='all' the gathered float32
+    rows. Returns the estimate in bytes."""
+    share = -(-int(n_rows) // max(size, 1))
+    row = 4 * n_features + 12
+    need = share * (row + 8 * n_features + 24)
+    if kind == "knn":
+        need += int(n_rows) * (row + 8 * n_features + 24 + 8)
+    elif kind == "forest" and (params or {}).get("rows") == "all":
+        need += int(n_rows) * (row + 8)
+    if limit is not None and need > limit.bytes:
+        per_row = max(1, need // max(int(n_rows), 1))
+        fit = max(1, int(limit.bytes // per_row))
+        what = {"knn": "k-NN gathers every train row onto every rank",
+                "forest": "--forest-rows all gathers every train row onto every rank"}.get(
+            kind, "each rank holds its share of the train rows")
+        raise CollectiveError(
+            f"--max-rows: {kind} on {n_rows} train rows x {n_features} features needs about "
+            f"{human_bytes(need)} per rank ({what}), more than the limit of {limit}: pass "
+            f"--max-rows {fit} or less" + (", or use more ranks" if kind not in ("knn",) and
+                                           (params or {}).get("rows") != "all" else ""))
+    return need
 
 
 def regression_metrics(model, X, Y, comm=None) -> dict | None:
@@ -63,8 +102,8 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
                 noise_copies: int = 1, noise_frame_stride: int = 1, seed: int = 0,
                 max_rows: int | None = None, threads: int = 1, log=None,
                 pushforward: int = 0, pushforward_rounds: int = 1,
-                pushforward_epochs: int | None = None, pushforward_stride: int = 1
-                ) -> LoadedModel:
+                pushforward_epochs: int | None = None, pushforward_stride: int = 1,
+                progress: bool = False, limit=None) -> LoadedModel:
     """Train one model on a feature directory and write MODEL; returns it (on every rank).
 
     `pushforward=K` (mlp only, needs `dataset`): after the first fit, `pushforward_rounds`
@@ -84,6 +123,10 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
     feats = FeatureData(feats_path)
     feats.require_intact(comm)  # a changed feature shard must not train silently
     est = make_estimator(kind, params)
+    n_train = feats.count("train") if max_rows is None else min(feats.count("train"),
+                                                                 int(max_rows))
+    check_rows_memory(kind, params or {}, n_train * (1 + (noise_copies if noise else 0)),
+                      feats.n_features, size, limit)
     t0 = time.perf_counter()
     X, Y = feats.load("train", comm=comm, max_rows=max_rows)
     n_clean = int(allreduce_sum(comm, np.array([X.shape[0]], np.float64))[0][0])
@@ -107,13 +150,48 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
         + f", {feats.n_features} features ({feats.feature_set.name}), target {feats.target},"
         f" {size} rank(s)")
     t_load = time.perf_counter() - t0
-    fit_kw = {}
+    if sig := signals.agreed(comm):  # stopped while loading: nothing worth keeping yet
+        raise signals.Preempted(f"{kind} training abandoned after loading its rows, nothing "
+                                "written; rerun the same command", sig)
+    from swatch.progress import Bar
+
+    fit_kw, bar = {}, None
     if kind == "mlp":
+        bar = Bar(comm, 0, progress, "mlp", "batch")
+
+        def on_batch(e: int, s: int, steps: int) -> None:
+            if bar.bar is not None and bar.bar.total != steps * est.epochs:
+                bar.bar.reset(total=steps * est.epochs)
+                bar.bar.update(e * steps + s)
+            bar.describe(f"mlp epoch {e + 1}/{est.epochs}")
+            bar.update(1)
+
+        def on_epoch(e: int, mse: float) -> None:
+            line = f"  epoch {e + 1}: train mse (standardised) {mse:.5g}"
+            if bar.bar is None or log is not None:
+                say(line)
+            elif rank == 0:  # above the live bar, on stdout as before
+                bar.bar.write(line, file=sys.stdout)
+
         fit_kw = {"checkpoint_dir": out / "checkpoint", "threads": threads,
-                  "on_epoch": lambda e, mse: say(f"  epoch {e + 1}: train mse "
-                                                 f"(standardised) {mse:.5g}")}
+                  "on_epoch": on_epoch, "on_batch": on_batch,
+                  "should_stop": lambda: signals.agreed(comm)}
+    elif kind == "forest":
+        bar = Bar(comm, int(est.n_estimators), progress, "forest", "tree")
+        last = [0]
+
+        def on_round(done: int) -> None:
+            bar.update(done - last[0])
+            last[0] = done
+
+        fit_kw = {"checkpoint_dir": out / "checkpoint" / "forest", "on_round": on_round,
+                  "should_stop": lambda: signals.agreed(comm)}
     t1 = time.perf_counter()
-    est.fit(X, Y, comm=comm, stats=feats.stats, **fit_kw)
+    try:
+        est.fit(X, Y, comm=comm, stats=feats.stats, **fit_kw)
+    finally:
+        if bar is not None:
+            bar.close()
     pf_info = None
     if pushforward:
         from learn.augment import pushforward_rows
@@ -131,9 +209,10 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
                 f"{pushforward}-step model rollouts; {epochs} more epochs")
             nxt = make_estimator("mlp", {**est.get_params(), "epochs": epochs,
                                          "seed": int(est.seed) + r})
+            pf_kw = {k: v for k, v in fit_kw.items() if k not in ("on_batch",)}
             nxt.fit(np.concatenate([X, Xp]), np.concatenate([Y, Yp]), comm=comm,
                     stats=feats.stats, init_from=est,
-                    **{**fit_kw, "checkpoint_dir": out / "checkpoint" / f"round-{r}"})
+                    **{**pf_kw, "checkpoint_dir": out / "checkpoint" / f"round-{r}"})
             est = nxt
         pf_info["epochs"] = epochs
     t_fit = time.perf_counter() - t1
@@ -193,6 +272,11 @@ def build_parser(extra_kinds: tuple[str, ...] = ()) -> argparse.ArgumentParser:
     p.add_argument("--max-rows", type=int, default=None,
                    help="cap the train rows (even deterministic stride over all rows)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per rank (mlp)")
+    p.add_argument("--max-memory", default=None, metavar="SIZE",
+                   help="refuse a fit whose rows need more memory than SIZE per rank (e.g. 8G, "
+                        "or 80%% of this rank's share of the node; default 50%%)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (trees grown, epochs and batches)")
     g = p.add_argument_group("linear")
     g.add_argument("--alpha", type=float, help="ridge penalty on standardised weights "
                    "(default 1e-3)")
@@ -205,11 +289,12 @@ def build_parser(extra_kinds: tuple[str, ...] = ()) -> argparse.ArgumentParser:
     g.add_argument("--trees", type=int, help="number of trees in the merged forest (32)")
     g.add_argument("--variant", choices=["random", "extra"], help="random forest or extra "
                    "trees (random)")
-    g.add_argument("--max-depth", type=int, help="tree depth limit (none)")
+    g.add_argument("--max-depth", type=int, help="tree depth limit (12; 0 for none)")
     g.add_argument("--min-samples-leaf", type=int, help="rows per leaf (1)")
     g.add_argument("--max-features", type=_max_features, help="features per split: a "
-                   "fraction, an integer count, 'sqrt' or 'log2' (1.0)")
-    g.add_argument("--max-samples", type=float, help="fraction of rows per tree")
+                   "fraction, an integer count, 'sqrt' or 'log2' (0.33)")
+    g.add_argument("--max-samples", type=float, help="fraction of rows per tree (0.5; 1 for "
+                   "a full bootstrap)")
     g.add_argument("--forest-rows", choices=["local", "all"], help="trees see their rank's "
                    "rows (local, default) or all rows gathered (rank-count independent)")
     g = p.add_argument_group("mlp")
@@ -271,7 +356,15 @@ def params_from_args(args: argparse.Namespace) -> dict:
 
 def run(args: argparse.Namespace, comm) -> LoadedModel:
     """Train what parsed `swatch train` arguments ask for (extra attributes are ignored)."""
+    from swatch.resources import memory_limit
+
     params = params_from_args(args)
+    if params.get("max_depth") == 0:
+        params["max_depth"] = None  # --max-depth 0: unlimited
+    try:
+        limit = memory_limit(comm, getattr(args, "max_memory", None), "--max-memory")
+    except ValueError as exc:
+        raise CollectiveError(str(exc)) from None
     res = train_model(args.feats, args.model, params, args.out, comm, noise=args.noise,
                       dataset=args.dataset, noise_copies=args.noise_copies,
                       noise_frame_stride=args.noise_frame_stride, seed=args.seed,
@@ -279,7 +372,11 @@ def run(args: argparse.Namespace, comm) -> LoadedModel:
                       pushforward=args.pushforward,
                       pushforward_rounds=args.pushforward_rounds,
                       pushforward_epochs=args.pushforward_epochs,
-                      pushforward_stride=args.pushforward_stride)
+                      pushforward_stride=args.pushforward_stride,
+                      progress=not getattr(args, "no_progress", True), limit=limit)
+    if getattr(args, "dagger", 0) and (sig := signals.agreed(comm)):
+        raise signals.Preempted(f"model {args.out} written, its DAgger rounds not started; "
+                                "rerun the same command", sig)
     if comm.Get_rank() == 0:
         print(json.dumps({"model": str(args.out), "kind": args.model,
                           "val": res.meta["metrics"]["val"],

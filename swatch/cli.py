@@ -14,7 +14,7 @@ import importlib.util
 import sys
 
 from swatch import signals
-from swatch.errors import EXPECTED_ERRORS, one_line
+from swatch.errors import EXPECTED_ERRORS, CollectiveError, one_line
 
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -74,6 +74,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"swatch {name}: stopped by {stop.signal_name}: {stop} (exit status "
                   f"{signals.PREEMPTED})", file=sys.stderr)
         return collective_exit(comm, signals.PREEMPTED)
+    except CollectiveError as exc:  # every rank raised it at the same check: say it once
+        from swatch.mpi import collective_error, world
+
+        return collective_error(world(), name, one_line(exc) or exc)
     except EXPECTED_ERRORS as exc:
         # Bad input (a wrong option value, a missing or damaged file, a model from elsewhere)
         # gets one clear line, not a traceback; SWATCH_DEBUG=1 shows the traceback. (Under

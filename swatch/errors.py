@@ -20,6 +20,11 @@ NO_SPACE = {errno.ENOSPC: "no space left on the device", errno.EDQUOT: "disk quo
             errno.EFBIG: "file too large (the file size limit, `ulimit -f`, or the file system)"}
 
 
+class CollectiveError(ValueError):
+    """Bad input every rank detects at the same point (a check on shared inputs before any
+    compute): rank 0 prints it once and all ranks exit 2 together, no abort needed."""
+
+
 class DiskFullError(OSError):
     """A write failed for lack of space; the message names the path and what to free."""
 

@@ -20,7 +20,7 @@ from collections.abc import Iterator
 
 from mpi4py import MPI
 
-from swatch.errors import one_line
+from swatch.errors import CollectiveError, one_line
 from swatch.signals import Preempted
 
 #: seconds between printing a rank's error and aborting the job
@@ -41,7 +41,7 @@ def abort_on_error(comm: MPI.Comm) -> Iterator[None]:
     """
     try:
         yield
-    except (SystemExit, Preempted):  # Preempted is raised on every rank alike (collective)
+    except (SystemExit, Preempted, CollectiveError):  # raised on every rank alike
         raise
     except BaseException as exc:  # noqa: BLE001 - any failure must end all ranks
         if comm.Get_size() == 1:
