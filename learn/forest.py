@@ -16,10 +16,11 @@ they add up the trees grown (rank 0's progress bar) and agree on a stop request
 back with a one-type allow-list), so a rerun after a kill or a stop grows only the missing
 trees and ends with the same forest.
 
-Defaults, chosen by measurement (docs/models.md): 32 trees of depth 12, a third of the features
-per split, half the rows per tree. Full-depth trees on all 159 features took 14-23 s each on the
-tiny features' 43k rows per rank; these take about 1.3 s, so `swatch train FEATS --model forest`
-on 2 ranks finishes within a minute.
+Defaults, chosen by measurement (docs/models.md): 32 trees of depth 12, sqrt(features) per
+split, half the rows per tree. On the tiny features (43k rows per rank, 159 features), trees
+grown that way took 0.9 s each against 23 s at full depth on every feature, with the same
+held-out error (RMSE 1.28 in target std units, scene-held-out, for both), so
+`swatch train FEATS --model forest` on 2 ranks finishes within a minute.
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ class ForestRegressor:
 
     def __init__(self, n_estimators: int = 32, variant: str = "random",
                  max_depth: int | None = 12, min_samples_leaf: int = 1,
-                 min_samples_split: int = 2, max_features: float | str | None = 0.33,
+                 min_samples_split: int = 2, max_features: float | str | None = "sqrt",
                  bootstrap: bool | None = None, max_samples: float | None = 0.5,
                  rows: str = "local", seed: int = 0):
         self.n_estimators = n_estimators

@@ -292,7 +292,7 @@ def build_parser(extra_kinds: tuple[str, ...] = ()) -> argparse.ArgumentParser:
     g.add_argument("--max-depth", type=int, help="tree depth limit (12; 0 for none)")
     g.add_argument("--min-samples-leaf", type=int, help="rows per leaf (1)")
     g.add_argument("--max-features", type=_max_features, help="features per split: a "
-                   "fraction, an integer count, 'sqrt' or 'log2' (0.33)")
+                   "fraction, an integer count, 'sqrt' or 'log2' (sqrt)")
     g.add_argument("--max-samples", type=float, help="fraction of rows per tree (0.5; 1 for "
                    "a full bootstrap)")
     g.add_argument("--forest-rows", choices=["local", "all"], help="trees see their rank's "

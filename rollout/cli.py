@@ -16,7 +16,11 @@ and with several scenes the two series of scene I go to `OUT/scene_<I:06d>/`. Po
 
 Under mpiexec the ranks take scenes dynamically; each scene's record is written atomically
 beside its series (`scene_metrics.json`) and a rerun with the same arguments and model skips
-scenes already done. Results do not depend on the number of ranks.
+scenes already done. Results do not depend on the number of ranks. Rank 0 shows the steps
+rolled out and the scenes done (`--no-progress` silences it). On SIGTERM or SIGUSR1
+(`swatch.signals`) each rank abandons its scene at the next chunk of steps (its files are
+written only once it is done), finished scenes are kept, metrics.json is not written, and the
+command exits 75; rerunning it resumes.
 """
 
 from __future__ import annotations
@@ -29,8 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
+from swatch import signals
 from swatch.atomic import write_json_atomic
 from swatch.mpi import abort_on_error, dynamic_items, rank_env_threads, world
+from swatch.progress import SharedProgress
 
 FORMAT_VERSION = 1
 
@@ -158,17 +164,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-vtk", action="store_true", help="metrics only, no VTK files")
     p.add_argument("--no-cost", action="store_true",
                    help="skip measuring the physics' reference cost (no speedup reported)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (steps rolled out, scenes done)")
     return p
 
 
-def run_scene(model, dataset, i: int, args, scene_dir: Path, checkpoints) -> dict:
+class _Abandoned(Exception):
+    """A scene given up mid-rollout on a stop request (nothing of it was written)."""
+
+
+def run_scene(model, dataset, i: int, args, scene_dir: Path, checkpoints,
+              on_steps=None) -> dict:
+    """Roll scene `i` out and write its series; `on_steps(n)` gets the steps done so far
+    (progress) and may raise to abandon the scene."""
     from rollout import metrics
     from rollout.engine import rollout
 
     sd = dataset.read_scene(i)
     res = rollout(model, sd, start_frame=args.start_frame, n_steps=args.steps,
                   every=args.every, boundary_layers=args.boundary_layers,
-                  exact_start=not args.shard_start, keep_frames=not args.no_vtk)
+                  exact_start=not args.shard_start, keep_frames=not args.no_vtk,
+                  on_chunk=on_steps)
     pc = None if args.no_cost else metrics.physics_cost(sd.scene, min(args.steps, 2000))
     rec = res.to_metrics(checkpoints, physics_cost=pc)
     rec["size"] = [sd.scene.rows, sd.scene.cols]
@@ -215,7 +231,9 @@ def main(argv: list[str] | None = None) -> int:
               "checkpoints": list(checkpoints), "vtk": not args.no_vtk,
               "cost": not args.no_cost}
         records = {}
-        for k in dynamic_items(comm, len(scenes)):
+        bar = SharedProgress(comm, len(scenes) * args.steps, not args.no_progress, "rollout",
+                             unit="step", items=("scenes", len(scenes)))
+        for k in dynamic_items(comm, len(scenes), stop=signals.requested):
             i = scenes[k]
             scene_dir = args.out if single else args.out / f"scene_{i:06d}"
             done = scene_dir / "scene_metrics.json"
@@ -224,17 +242,39 @@ def main(argv: list[str] | None = None) -> int:
                     old = json.loads(done.read_text())
                     if old.get("fingerprint") == fp:
                         records[i] = old["record"]
+                        bar.add(args.steps, 1)
                         continue
                 except (json.JSONDecodeError, KeyError):
                     pass
-            rec = _jsonable(run_scene(model, dataset, i, args, scene_dir, checkpoints))
+            shown = [0]
+
+            def on_steps(n: int, shown=shown) -> None:
+                bar.add(n - shown[0])
+                shown[0] = n
+                if signals.requested():
+                    raise _Abandoned
+
+            try:
+                rec = _jsonable(run_scene(model, dataset, i, args, scene_dir, checkpoints,
+                                          on_steps))
+            except _Abandoned:
+                continue
             atomic_write_json(done, {"fingerprint": fp, "record": rec})
             records[i] = rec
+            bar.add(args.steps - shown[0], 1)
+        bar.finish()
         gathered = comm.gather(records, root=0)
+        allrec = {}
         if rank == 0:
-            allrec = {}
             for part in gathered:
                 allrec.update(part)
+        n_done = comm.bcast(len(allrec), root=0)
+        if n_done < len(scenes):
+            raise signals.Preempted(
+                f"{n_done} of {len(scenes)} scenes rolled out and kept under {args.out}, the "
+                "scenes in progress abandoned, no metrics.json yet; rerun the same command to "
+                "resume", signals.agreed(comm))
+        if rank == 0:
             per_scene = [allrec[i] for i in scenes]
             out = {"format_version": FORMAT_VERSION, "model": model.describe(),
                    "args": fp, "scenes": per_scene,

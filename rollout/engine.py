@@ -181,12 +181,14 @@ CHUNK = 64
 
 def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int = 1000, *,
             every: int = 10, boundary_layers: int = 0, exact_start: bool = True,
-            keep_frames: bool = True) -> RolloutResult:
+            keep_frames: bool = True, on_chunk=None) -> RolloutResult:
     """Roll `model` out on one scene for `n_steps` steps of `dt` from `start_frame`.
 
     `scene_data` is a `factory.shards.SceneData` (any object with `index`, `scene`, `x`, `v`,
     `pinned`). Frames are kept every `every` steps (0: only the start and the end) plus the
     last stable state. Returns a `RolloutResult`; never raises for an unstable model.
+    `on_chunk(steps_done)` is called after every chunk of steps (progress; it may raise to
+    abandon the scene).
     """
     scene = scene_data.scene
     if n_steps < 1:
@@ -289,6 +291,8 @@ def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int 
                 frames.append((n + k + 1, visited[k][0].copy(), visited[k][1].copy(),
                                truths[k][0].copy(), truths[k][1].copy()))
         n += k + 1 if stop is not None else m
+        if on_chunk is not None:
+            on_chunk(n)
     stable = n - 1 if stop is not None else n
     if not keep_frames:  # still report start and last stable state in the arrays
         frames = []

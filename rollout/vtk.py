@@ -61,7 +61,8 @@ def write_vtu(path: str | Path, points: np.ndarray, cells: np.ndarray,
     mesh = meshio.Mesh(points, [("triangle", np.asarray(cells, dtype=np.int64))],
                        point_data=pdata)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".vtu")
+    # hidden and ending in .tmp: a kill mid-write never leaves a file that looks like a frame
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
     os.close(fd)
     try:
         meshio.write(tmp, mesh, file_format="vtu", binary=True, compression="zlib")
@@ -103,6 +104,8 @@ class SeriesWriter:
         self.cells = triangles(rows, cols)
         self.frame_dir = self.out_dir / name
         self.frame_dir.mkdir(parents=True, exist_ok=True)
+        for stale in self.frame_dir.glob(f".{name}_*.tmp"):  # a killed run's half frame
+            stale.unlink(missing_ok=True)
         self.entries: list[tuple[float, str]] = []
         self._last_t = -np.inf
 

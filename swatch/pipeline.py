@@ -3,8 +3,13 @@
 Stages run in order in one process per rank (generate -> features -> train -> rollout ->
 report), each through its own `main(argv)`, so a pipeline run is exactly the sequence of
 commands a user could type, and each stage's resume logic applies: rerunning a killed pipeline
-redoes only what is missing. Output layout: `DIR/data`, `DIR/feats`, `DIR/models/<name>`,
-`DIR/rollouts/<name>`, `DIR/report`.
+redoes only what is missing (a model whose training command and features are unchanged since
+it was written, `MODEL/.pipeline.json`, is not trained again). Output layout: `DIR/data`,
+`DIR/feats`, `DIR/models/<name>`, `DIR/rollouts/<name>`, `DIR/report`.
+
+On SIGTERM or SIGUSR1 (`swatch.signals`) the running stage stops at its unit boundary and the
+pipeline exits 75 with it; a signal that arrives while a stage finishes its last unit stops
+the pipeline before the next stage. `--no-progress` is passed to every stage.
 """
 
 from __future__ import annotations
@@ -12,12 +17,15 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import json
 import sys
 import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from swatch import signals
+from swatch.atomic import sha256_file, write_json_atomic
 from swatch.mpi import abort_on_error, collective_error, world
 
 STAGES = ("generate", "features", "train", "rollout", "report")
@@ -179,11 +187,58 @@ def check_commands(cmds: list[tuple[str, str, list[str]]], path: str | Path) -> 
                 fail(str(e).removeprefix("swatch train: error: "))
 
 
-def run_job(job: Job, out: Path, comm, stages: tuple[str, ...] | None = None) -> None:
-    """Run the job's stages (or the given subset) into `out`."""
+#: the stages whose command takes --no-progress
+_PROGRESS = ("factory.generate", "learn.dataset", "swatch.train_cmd", "rollout.cli")
+STAMP = ".pipeline.json"
+
+
+def _stamp(argv: list[str], feats: Path, model: Path) -> dict | None:
+    """What a finished training command leaves for the rerun: its arguments, the features'
+    checksum and model.json's sha256 (None if the model is missing)."""
+    try:
+        checksum = json.loads((feats / "stats.json").read_text()).get("checksum")
+        return {"argv": list(argv), "features_checksum": checksum,
+                "model_json_sha256": sha256_file(model / "model.json")}
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def _trained(argv: list[str], feats: Path, model: Path) -> bool:
+    try:
+        old = json.loads((model / STAMP).read_text())
+    except (OSError, ValueError):
+        return False
+    return old == _stamp(argv, feats, model)
+
+
+def run_job(job: Job, out: Path, comm, stages: tuple[str, ...] | None = None,
+            progress: bool = True) -> None:
+    """Run the job's stages (or the given subset) into `out`; raises `signals.Preempted` on
+    every rank when a stop signal ended it early."""
     t0 = time.perf_counter()
-    for _, module, argv in commands(job, out, stages):
+    done: list[str] = []
+    for stage, module, argv in commands(job, out, stages):
+        if sig := signals.agreed(comm):
+            raise signals.Preempted(f"stages {', '.join(done) or 'none'} done, stopped before "
+                                    f"{stage}; rerun the same command to resume", sig)
+        stamped = list(argv)  # what the model's stamp records (progress is not an input)
+        if not progress and module in _PROGRESS:
+            argv = [*argv, "--no-progress"]
+        if module == "swatch.train_cmd":
+            model = Path(argv[argv.index("--out") + 1])
+            skip = _trained(stamped, out / "feats", model) if comm.Get_rank() == 0 else None
+            if comm.bcast(skip, root=0):
+                if comm.Get_rank() == 0:
+                    print(f"\n== {stage}: {model} is up to date (same command and "
+                          "features), not trained again", flush=True)
+                done.append(stage)
+                continue
         _run(module, argv, comm)
+        if module == "swatch.train_cmd" and comm.Get_rank() == 0:
+            stamp = _stamp(stamped, out / "feats", model)
+            if stamp is not None:
+                write_json_atomic(model / STAMP, stamp)
+        done.append(stage)
     if comm.Get_rank() == 0:
         print(f"\npipeline done in {time.perf_counter() - t0:.1f} s: {out}", flush=True)
 
@@ -197,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--stages", nargs="+", choices=STAGES,
                     help="run only these stages (default: all in the job)")
+    ap.add_argument("--no-progress", action="store_true",
+                    help="no progress bars in any stage")
     a = ap.parse_args(argv)
     comm = world()
     stages = tuple(a.stages) if a.stages else None
@@ -207,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(e) if isinstance(e, JobError) else f"{a.job}: {e}"
         return collective_error(comm, "pipeline", msg)  # the same on every rank
     with abort_on_error(comm):
-        run_job(job, Path(a.out), comm, stages)
+        run_job(job, Path(a.out), comm, stages, progress=not a.no_progress)
     return 0
 
 

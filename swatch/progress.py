@@ -55,32 +55,39 @@ class SharedProgress:
     TAG = 23
 
     def __init__(self, comm: MPI.Comm, total: int, enabled: bool, desc: str,
-                 unit: str = "scene"):
+                 unit: str = "scene", items: tuple[str, int] | None = None):
+        """`items=(name, count)` adds a second count shown beside the bar (rollout: scenes
+        done beside steps)."""
         self.comm = comm.Dup()
         self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
         self.done, self.finished, self._reqs = 0, 0, []
+        self.items, self.items_done = items, 0
         self.bar = Bar(self.comm, total, enabled, desc, unit)
 
-    def add(self, n: int = 1) -> None:
+    def add(self, n: int = 1, items: int = 0) -> None:
         if self.rank == 0:
-            self._count(n)
+            self._count(n, items)
             self.poll()
         else:
-            self._reqs.append(self.comm.isend(n, dest=0, tag=self.TAG))
+            self._reqs.append(self.comm.isend((n, items), dest=0, tag=self.TAG))
 
-    def _count(self, n: int) -> None:
+    def _count(self, n: int, items: int = 0) -> None:
         self.done += n
-        self.bar.update(n)
+        self.items_done += items
+        if self.items is not None:
+            self.bar.update(n, **{self.items[0]: f"{self.items_done}/{self.items[1]}"})
+        else:
+            self.bar.update(n)
 
     def poll(self) -> None:
         """Rank 0: take every message that has arrived (counts, and ranks that finished)."""
         st = MPI.Status()
         while self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=self.TAG, status=st):
-            n = self.comm.recv(source=st.Get_source(), tag=self.TAG)
-            if n is None:
+            msg = self.comm.recv(source=st.Get_source(), tag=self.TAG)
+            if msg is None:
                 self.finished += 1
             else:
-                self._count(n)
+                self._count(*msg)
 
     def finish(self) -> None:
         """Collective: other ranks report done; rank 0 keeps the bar live until all have."""
