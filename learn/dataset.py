@@ -80,12 +80,17 @@ def check_pass_memory(ds, fs: FeatureSet, target: str, every: int,
     if max_per_scene is not None:
         per_scene = min(per_scene, int(max_per_scene))
     n_rows = per_scene * w.per_shard
-    need = rows_memory(n_rows, fs.n_features) + 36 * w.n_frames * w.rows * w.cols
+    states = 36 * w.n_frames * w.rows * w.cols  # the scene's x, v, a_pre as read (float32)
+    need = rows_memory(n_rows, fs.n_features) + states
     if need > limit.bytes:
         from swatch.errors import human_bytes
 
-        fit = max(1, int(limit.bytes // (w.per_shard * ROW_COPIES
-                                         * (4 * fs.n_features + ROW_EXTRA_BYTES))))
+        fit = int((limit.bytes - states) // (w.per_shard * ROW_COPIES
+                                             * (4 * fs.n_features + ROW_EXTRA_BYTES)))
+        if fit < 1:
+            raise PassError(f"--max-memory: one scene of {ds.path} alone holds about "
+                            f"{human_bytes(states)} of states, more than the limit of "
+                            f"{limit}: raise --max-memory")
         raise PassError(
             f"--max-per-scene: a feature shard of {ds.path} would hold up to {n_rows} rows "
             f"({w.per_shard} scenes of up to {per_scene} rows: {frames} frames x {w.rows * w.cols}"
@@ -252,7 +257,7 @@ def execute(ds, fs: FeatureSet, opts: dict, out: str | Path, comm, force: bool =
     out = Path(out)
     if comm.Get_rank() == 0:
         out.mkdir(parents=True, exist_ok=True)
-        for stale in out.glob(".features-*.h5.tmp-*"):  # left by an interrupted run
+        for stale in out.glob(".features-*.tmp"):  # left by an interrupted run
             stale.unlink()
     comm.Barrier()
     shards = list(ds.shards)
@@ -295,7 +300,7 @@ def execute(ds, fs: FeatureSet, opts: dict, out: str | Path, comm, force: bool =
                 "split_fractions": opts["split_fractions"], "split_seed": opts["split_seed"],
                 "splits": splits, "every": opts["every"],
                 "max_per_scene": opts["max_per_scene"],
-                "include_pinned": opts["include_pinned"], "reused_shards": int(reused)}
+                "include_pinned": opts["include_pinned"]}  # no run-dependent fields
         stats = featfiles.finalize_directory(out, entries, fs, opts["target"], meta)
         stats["_reused"] = int(reused)
         stats["_n_shards"] = len(entries)

@@ -25,6 +25,9 @@ from pathlib import Path
 #: crash signals: the file (or the library on it) is at fault
 CRASH_SIGNALS = {signal.SIGSEGV, signal.SIGBUS, signal.SIGABRT, signal.SIGFPE, signal.SIGILL}
 
+#: the child's command line (a test may point it at another reader)
+CHILD = (sys.executable, "-m", "swatch.h5probe")
+
 _trusted: dict[str, tuple] = {}
 _probed: dict[str, tuple] = {}
 _child: dict[str, subprocess.Popen | None] = {"proc": None}
@@ -76,7 +79,7 @@ def _start() -> subprocess.Popen:
     if proc is not None and proc.poll() is None:
         return proc
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PMI_", "MPI", "HYDRA"))}
-    proc = subprocess.Popen([sys.executable, "-m", "swatch.h5probe"], stdin=subprocess.PIPE,
+    proc = subprocess.Popen(list(CHILD), stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                             env=env, bufsize=1)
     _child["proc"] = proc
