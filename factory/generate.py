@@ -282,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "default 50%%)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the effective config (the file with these overrides and every "
+                        "default) as TOML and exit")
     return p
 
 
@@ -306,6 +309,12 @@ def main(argv: list[str] | None = None) -> int:
             limit = memory_limit(comm, args.max_scene_memory, "--max-scene-memory")
         except ValueError as e:  # a config key, or the --max-scene-memory value
             return collective_error(comm, "generate", e)
+        if args.print_config:
+            if rank == 0:
+                from factory.configtoml import dumps
+
+                print(dumps(cfg.to_dict()), end="")
+            return 0
         try:
             res = generate(cfg, args.out, comm, progress=not args.no_progress,
                            overwrite=args.overwrite, limit=limit, log=say)

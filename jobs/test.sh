@@ -6,6 +6,15 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/pip install -q -e '.[mpich,test]'
+# h5dump (the HDF5 C library's own reader) checks that default shards need no h5py filter;
+# the test fails, not skips, without it
+if ! command -v h5dump >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    (apt-get update -qq && apt-get install -y -qq hdf5-tools) >/dev/null
+  else
+    echo "warning: h5dump missing (apt-get install hdf5-tools): its test will fail" >&2
+  fi
+fi
 .venv/bin/ruff check .
 export OMP_NUM_THREADS=1
 echo "== serial pass (pytest; multi-rank jobs launched with .venv/bin/mpiexec)"

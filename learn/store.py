@@ -24,27 +24,45 @@ that records no versions (written before they were recorded) loads with a warnin
 from __future__ import annotations
 
 import hashlib
+import importlib
 import io
 import json
 import os
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
-from learn.forest import ForestRegressor
-from learn.knn import KNNRegressor
-from learn.linear import RidgeRegressor
-from learn.mlp import MLPRegressor
 from swatch.atomic import write_bytes_atomic
 
 FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
-#: kind -> (estimator class, weights file name)
-KINDS = {"linear": (RidgeRegressor, "weights.npz"), "knn": (KNNRegressor, "model.skops"),
-         "forest": (ForestRegressor, "model.skops"), "mlp": (MLPRegressor, "weights.pt")}
+#: kind -> weights file name
+WEIGHTS = {"linear": "weights.npz", "knn": "model.skops", "forest": "model.skops",
+           "mlp": "weights.pt"}
+_CLASSES = {"linear": ("learn.linear", "RidgeRegressor"), "knn": ("learn.knn", "KNNRegressor"),
+            "forest": ("learn.forest", "ForestRegressor"), "mlp": ("learn.mlp", "MLPRegressor")}
+
+
+class _Kinds(Mapping):
+    """kind -> (estimator class, weights file name); a class is imported when first asked
+    for, so a linear model never pays for importing torch (2.6 s of CPU) or scikit-learn."""
+
+    def __getitem__(self, kind: str):
+        mod, name = _CLASSES[kind]
+        return getattr(importlib.import_module(mod), name), WEIGHTS[kind]
+
+    def __iter__(self):
+        return iter(WEIGHTS)
+
+    def __len__(self) -> int:
+        return len(WEIGHTS)
+
+
+KINDS = _Kinds()
 #: The only non-default skops types a model file may contain (skops trusts plain sklearn
 #: estimators and numpy/builtin containers itself). Anything else is refused by name.
 SKOPS_TRUSTED = (
@@ -167,7 +185,7 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
         raise ModelError(f"the {kind} estimator is not fitted")
     path.mkdir(parents=True, exist_ok=True)
     data = _weights_bytes(estimator)
-    wname = KINDS[kind][1]
+    wname = WEIGHTS[kind]
     doc = dict(meta or {})
     fs = doc.get("feature_set")
     if fs is not None and not isinstance(fs, dict):
@@ -182,7 +200,7 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
     write_bytes_atomic(path / wname, data)
     write_bytes_atomic(path / MODEL_JSON, (json.dumps(doc, indent=1, sort_keys=True, default=_json)
                                       + "\n").encode())
-    for other in {w for _, w in KINDS.values()} - {wname}:  # a previous model of another kind
+    for other in set(WEIGHTS.values()) - {wname}:  # a previous model of another kind
         (path / other).unlink(missing_ok=True)
     return doc
 
@@ -360,10 +378,10 @@ def load_model(path: str | Path, feature_set=None) -> LoadedModel:
     meta = read_meta(path)
     if feature_set is not None:
         check_feature_set(meta, feature_set, path)
-    wname = meta["weights"].get("file", KINDS[meta["kind"]][1])
-    if wname != KINDS[meta["kind"]][1]:
+    wname = meta["weights"].get("file", WEIGHTS[meta["kind"]])
+    if wname != WEIGHTS[meta["kind"]]:
         raise ModelError(f"{path / MODEL_JSON}: weights file {wname!r} is not the "
-                         f"{meta['kind']} format {KINDS[meta['kind']][1]!r}")
+                         f"{meta['kind']} format {WEIGHTS[meta['kind']]!r}")
     file = path / wname
     if meta["kind"] in ("knn", "forest"):
         check_sklearn_version(meta, path / MODEL_JSON)

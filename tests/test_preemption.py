@@ -42,6 +42,8 @@ TRAIN = {
     "spring": [],
 }
 ROLLOUT = ["--split", "all", "--steps", "300", "--every", "30", "--no-cost"]
+#: every 4th saved frame: 24k rows, enough for every model, a quarter of the reading
+FEATURES = ["--every", "4"]
 
 
 def _job_toml(path: Path) -> Path:
@@ -50,6 +52,7 @@ def _job_toml(path: Path) -> Path:
         config = "{TINY}"
         scenes_per_shard = 1
         [features]
+        every = 4
         [[train]]
         name = "linear"
         model = "linear"
@@ -77,11 +80,9 @@ def ref(tmp_path_factory):
     job = _job_toml(root / "job.toml")
     data, feats = root / "data", root / "feats"
     cmds = [["generate", str(TINY), "--out", str(data), "--scenes-per-shard", "1"],
-            ["features", str(data), "--out", str(feats)]]
-    for kind, args in TRAIN.items():
-        extra = ["--dataset", str(data)] if kind == "spring" else []
-        cmds.append(["train", str(feats), "--model", kind, "--out", str(root / "models" / kind),
-                     *args, *extra])
+            ["features", str(data), "--out", str(feats), *FEATURES]]
+    for kind in TRAIN:
+        cmds.append(_train_args(root, kind, root / "models" / kind))
     cmds.append(["rollout", "physics", "--dataset", str(data), "--out", str(root / "rollout"),
                  *ROLLOUT])
     cmds.append(["pipeline", str(job), "--out", str(root / "pipeline")])
@@ -200,7 +201,7 @@ def test_generate_stops_on_sigterm_and_the_rerun_writes_the_same_bytes(tmp_path)
 # ---------------------------------------------------------------------------- features
 def test_feature_pass_stopped_then_killed_resumes_to_the_same_bytes(ref, tmp_path):
     out = tmp_path / "feats"
-    args = ["features", str(ref / "data"), "--out", str(out)]
+    args = ["features", str(ref / "data"), "--out", str(out), *FEATURES]
     job = Job(2, args)
     job.wait_for(lambda: any(out.glob("features-*.h5")), what="a feature shard")
     job.stop_ranks(signal.SIGUSR1)
@@ -232,53 +233,89 @@ def _predictions(model_dir: Path, feats: Path) -> np.ndarray:
     return load_model(model_dir).predict(X[:2000])
 
 
-@pytest.mark.parametrize("kind, unit", [("mlp", "checkpoint/checkpoint.pt"),
-                                        ("forest", "checkpoint/forest/tree-*.skops")])
-def test_training_stopped_then_killed_resumes_to_the_same_predictions(ref, tmp_path, kind,
-                                                                       unit):
-    out = tmp_path / kind
-    args = ["train", str(ref / "feats"), "--model", kind, "--out", str(out), *TRAIN[kind]]
+def _train_args(ref: Path, kind: str, out: Path) -> list[str]:
+    extra = ["--dataset", str(ref / "data")] if kind == "spring" else []
+    return ["train", str(ref / "feats"), "--model", kind, "--out", str(out), *TRAIN[kind],
+            *extra]
+
+
+def _same_model(ref: Path, kind: str, out: Path) -> None:
+    if kind == "spring":  # the law's predictions are a function of its coefficients alone
+        a = json.loads((ref / "models" / kind / "model.json").read_text())["coef"]
+        assert json.loads((out / "model.json").read_text())["coef"] == a
+    else:
+        want = _predictions(ref / "models" / kind, ref / "feats")
+        assert np.array_equal(_predictions(out, ref / "feats"), want)
+
+
+TREES = "checkpoint/forest/tree-*.skops"
+
+
+def test_forest_stopped_then_killed_resumes_to_the_same_predictions(ref, tmp_path):
+    """Rounds of trees: a stop keeps the grown trees, a kill loses at most the trees being
+    grown, and the rerun grows only the missing ones into the same forest."""
+    out = tmp_path / "forest"
+    args = _train_args(ref, "forest", out)
     job = Job(2, args)
-    job.wait_for(lambda: any(out.glob(unit)), what=f"the first {unit}")
+    job.wait_for(lambda: any(out.glob(TREES)), what="the first tree")
     job.stop_ranks(signal.SIGTERM)
     _assert_stopped(job, job.finish(), "SIGTERM")
-    assert not (out / "model.json").exists()
-    units = {str(p): p.stat().st_mtime_ns for p in out.glob(unit)}
-    assert units
-    # the rerun resumes from what was kept; kill it when it has added to that
+    assert not (out / "model.json").exists() and "trees grown" in job.stderr
+    kept = {str(p): p.stat().st_mtime_ns for p in out.glob(TREES)}
+    assert 0 < len(kept) < 16
     job = Job(2, args)
-    job.wait_for(lambda: len(list(out.glob(unit))) > len(units)
-                 or any(_newer(p, units) for p in out.glob(unit)), what="more progress")
+    job.wait_for(lambda: len(list(out.glob(TREES))) > len(kept), what="another tree")
+    job.kill()
+    assert_nothing_half_written(out)
+    assert not (out / "model.json").exists()
+    assert all(Path(p).stat().st_mtime_ns == t for p, t in kept.items())  # reused, not regrown
+    proc = run_swatch(2, *args, timeout=T)
+    assert "tree/s" in proc.stderr  # rank 0's progress: trees grown
+    _same_model(ref, "forest", out)
+    assert not (out / "checkpoint").exists()
+
+
+def test_mlp_killed_between_epochs_resumes_to_the_same_predictions(ref, tmp_path):
+    """(Its stop on a signal is the pipeline test's.)"""
+    out = tmp_path / "mlp"
+    args = _train_args(ref, "mlp", out)
+    ckpt = out / "checkpoint" / "checkpoint.pt"
+    job = Job(2, args)
+    job.wait_for(ckpt.exists, what="the first checkpoint")
     job.kill()
     assert_nothing_half_written(out)
     assert not (out / "model.json").exists()
     proc = run_swatch(2, *args, timeout=T)
-    assert "tree/s" in proc.stderr if kind == "forest" else "batch/s" in proc.stderr  # progress
-    want = _predictions(ref / "models" / kind, ref / "feats")
-    assert np.array_equal(_predictions(out, ref / "feats"), want)
+    assert "batch/s" in proc.stderr and "mlp epoch 6/6" in proc.stderr  # epochs with batches
+    assert proc.stdout.count("  epoch ") < 6  # it resumed after the killed run's epochs
+    _same_model(ref, "mlp", out)
 
 
-@pytest.mark.parametrize("kind", ["linear", "knn", "spring"])
-def test_killed_single_unit_fits_rerun_to_the_same_model(ref, tmp_path, kind):
-    out = tmp_path / kind
-    extra = ["--dataset", str(ref / "data")] if kind == "spring" else []
-    args = ["train", str(ref / "feats"), "--model", kind, "--out", str(out), *TRAIN[kind],
-            *extra]
-    job = Job(2, args)
-    # the child process that checks files the job did not write: it is reading its input
-    job.wait_for(lambda: job.has_child("swatch.h5probe"), what="the input being read")
-    job.kill()
-    assert not (out / "model.json").exists()
-    if out.exists():
-        assert_nothing_half_written(out)
-    run_swatch(2, *args, timeout=T)
-    if kind == "spring":
-        a = json.loads((ref / "models" / kind / "model.json").read_text())["coef"]
-        b = json.loads((out / "model.json").read_text())["coef"]
-        assert a == b
-    else:
-        want = _predictions(ref / "models" / kind, ref / "feats")
-        assert np.array_equal(_predictions(out, ref / "feats"), want)
+def test_killed_single_unit_fits_rerun_to_the_same_models(ref, tmp_path):
+    """Linear, k-NN and the spring law fit in one pass: each job is killed while it reads its
+    input (the child process that checks files it did not write is running); the reruns,
+    the same commands (run by one 2-rank job, through `swatch.cli.main`), give the
+    uninterrupted models."""
+    kinds = ("linear", "knn", "spring")
+    for kind in kinds:
+        out = tmp_path / kind
+        job = Job(2, _train_args(ref, kind, out))
+        job.wait_for(lambda job=job: job.has_child("swatch.h5probe"), what="the input read")
+        job.kill()
+        assert not (out / "model.json").exists()
+        if out.exists():
+            assert_nothing_half_written(out)
+    script = tmp_path / "rerun.py"
+    script.write_text(textwrap.dedent(f"""
+        import sys
+        from swatch.cli import main
+        for argv in {[_train_args(ref, k, tmp_path / k) for k in kinds]!r}:
+            if main([*argv, "--no-progress"]) != 0:
+                sys.exit(f"failed: {{argv}}")
+    """))
+    run_mpi(2, [str(script)], timeout=T)
+    for kind in kinds:
+        _same_model(ref, kind, tmp_path / kind)
 
 
 # ---------------------------------------------------------------------------- rollout
@@ -328,6 +365,7 @@ def test_pipeline_stopped_mid_training_resumes_to_the_same_outputs(ref, tmp_path
     assert not (out / "rollouts").exists()
     proc = run_swatch(2, *args, "--no-progress", timeout=T)
     assert "is up to date" in proc.stdout  # the linear model is not trained again
+    assert "%|" not in proc.stderr  # --no-progress reached every stage: no bar anywhere
     r = ref / "pipeline"
     for name in ("linear", "mlp"):
         assert np.array_equal(_predictions(out / "models" / name, out / "feats"),
