@@ -49,7 +49,9 @@ LIBVER = ("v110", "v110")
 GZIP_LEVEL = 1
 #: `compression` of a dataset config -> h5py filter options for the (frames, V, 3) arrays:
 #: gzip (deflate + shuffle, the default: in every HDF5 build), lzf (h5py's own filter 32000:
-#: 1.8x faster to write, 86% of raw, but only h5py reads it), none.
+#: 1.8x faster to write, 86% of raw, but only h5py reads it, and its output is not
+#: reproducible byte for byte: h5py's liblzf leaves its hash table uninitialised, so the same
+#: values compress to different valid bytes from one call to the next), none.
 COMPRESSION = {"lzf": {"compression": "lzf", "shuffle": True},
                "gzip": {"compression": "gzip", "compression_opts": GZIP_LEVEL, "shuffle": True},
                "none": {}}

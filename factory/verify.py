@@ -1,9 +1,12 @@
 """`swatch verify DIR`: check every shard of a dataset against its dataset.json.
 
 Each shard must exist, have the recorded size (else it is named "truncated") and sha256 (else
-"altered"); `--deep` also opens every shard and checks its scene groups, shapes and dtypes.
-Exit status: 0 when all shards are intact, 1 when any is missing/truncated/altered, 2 when the
-directory is not a readable dataset. Under `mpiexec -n N` ranks hash disjoint shards.
+"altered"), and open cleanly in a child process (`swatch.h5safe`: a crash or a hang of the HDF5
+library there, an external link, a virtual dataset or external storage make it "unsafe");
+`--deep` also opens every shard here and checks its scene groups, shapes and dtypes.
+Exit status: 0 when all shards are intact, 1 when any is missing/truncated/altered/unsafe, 2
+when the directory is not a readable dataset. Under `mpiexec -n N` ranks check disjoint shards;
+rank 0 shows a progress bar (`--no-progress` silences it).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import sys
 
 from factory.shards import Dataset, DatasetError, verify_shard
 from swatch.mpi import abort_on_error, collective_error, collective_exit, dynamic_items, world
+from swatch.progress import SharedProgress
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--deep", action="store_true",
                    help="also open every shard and check its scenes, shapes and dtypes")
     p.add_argument("-q", "--quiet", action="store_true", help="print problems only")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
@@ -38,10 +43,14 @@ def main(argv: list[str] | None = None) -> int:
         except (DatasetError, ValueError, KeyError) as e:  # every rank sees the same error
             return collective_error(comm, "verify", e)
         mine = []
+        bar = SharedProgress(comm, len(ds.shards), not (args.no_progress or args.quiet),
+                             "verify", unit="shard")
         for k in dynamic_items(comm, len(ds.shards)):
             p = verify_shard(ds.path, ds.shards[k], ds.config, deep=args.deep)
             if p:
                 mine.append((k, p))
+            bar.add(1)
+        bar.finish()
         gathered = comm.gather(mine, root=0)
         bad = 0
         if rank == 0:
