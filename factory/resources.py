@@ -124,7 +124,7 @@ class DatasetPlan:
         t = self.seconds_one_rank / max(ranks, 1)
         return (f"estimate: {self.n_scenes} scenes, about {human_bytes(self.disk_bytes)} on "
                 f"disk ({compression}; {human_bytes(self.raw_bytes)} raw), "
-                f"{self.vertex_substeps:.3g} vertex-substeps (about {_duration(t)} on "
+                f"{self.vertex_substeps:.3g} vertex-substeps ({_duration(t)} on "
                 f"{ranks} rank(s) at {VERTEX_SUBSTEPS_PER_SECOND:.0e}/s each), largest scene "
                 f"{human_bytes(self.largest_memory)} of working memory")
 
@@ -133,10 +133,10 @@ def _duration(s: float) -> str:
     if s < 1:
         return "under 1 s"
     if s < 90:
-        return f"{s:.0f} s"
+        return f"about {s:.0f} s"
     if s < 5400:
-        return f"{s / 60:.0f} min"
-    return f"{s / 3600:.1f} h"
+        return f"about {s / 60:.0f} min"
+    return f"about {s / 3600:.1f} h"
 
 
 def scene_raw_bytes(rows: int, cols: int, n_frames: int) -> int:
