@@ -372,3 +372,34 @@ def test_pipeline_stopped_mid_training_resumes_to_the_same_outputs(ref, tmp_path
                               _predictions(r / "models" / name, r / "feats"))
         assert _metrics(out / "rollouts" / name) == _metrics(r / "rollouts" / name)
     assert all(not p.name.endswith(".tmp") for p in visible_files(out))
+
+
+# ---------------------------------------------------------------------------- in process
+@pytest.mark.mpi(min_size=2)
+@pytest.mark.timeout(120)
+def test_a_stop_on_one_rank_ends_every_ranks_loop_and_all_agree():
+    """The agreement itself: rank 1 alone asks to stop after its third item; every rank's loop
+    ends at its next request (none hangs), no item is handed out twice, and `agreed` gives
+    every rank the signal only rank 1 received."""
+    from mpi4py import MPI
+
+    from swatch import signals
+    from swatch.mpi import dynamic_items
+
+    comm = MPI.COMM_WORLD
+    mine, asked = [], {"stop": False}
+    for i in dynamic_items(comm, 10_000, stop=lambda: asked["stop"]):
+        mine.append(i)
+        if comm.rank == 1 and len(mine) == 3:
+            asked["stop"] = True
+        time.sleep(0.002)
+    every = [i for part in comm.allgather(mine) for i in part]
+    assert len(every) == len(set(every)) < 10_000
+    if comm.rank == 1:
+        assert len(mine) == 3
+        signals._state["signum"] = int(signal.SIGUSR1)
+    try:
+        assert signals.agreed(comm) == int(signal.SIGUSR1)
+    finally:
+        signals.reset()
+    assert signals.agreed(comm) == 0
