@@ -50,9 +50,13 @@ def _resolved(path: str | Path) -> str:
 
 
 def trust(path: str | Path) -> None:
-    """Mark a file this run wrote (and just renamed into place) as safe to open directly."""
+    """Mark a file this run wrote (and just renamed into place) as safe to open directly
+    (a file this rank cannot see is simply not trusted: it will be checked if opened)."""
     p = _resolved(path)
-    _trusted[p] = _key(p)
+    try:
+        _trusted[p] = _key(p)
+    except OSError:
+        _trusted.pop(p, None)
 
 
 def is_trusted(path: str | Path) -> bool:

@@ -97,10 +97,15 @@ def test_the_estimate_is_printed_and_max_scene_memory_sets_the_limit(tmp_path):
 
 def test_the_memory_estimate_bounds_a_scenes_measured_peak(tmp_path):
     """Peak RSS growth of `build_shard` on one scene (measured in a fresh process after a
-    warm-up) stays within `factory.resources.scene_memory`, and is not far below it."""
+    warm-up, the peak reset through /proc/self/clear_refs) stays within
+    `factory.resources.scene_memory`, and is not far below it."""
     script = tmp_path / "peak.py"
     script.write_text(textwrap.dedent(f"""
-        import resource, json
+        import json
+        def status(key):
+            for line in open("/proc/self/status"):
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) * 1024
         from factory.config import load_config
         from factory.scene import Scene
         from factory.shards import build_shard
@@ -110,9 +115,11 @@ def test_the_memory_estimate_bounds_a_scenes_measured_peak(tmp_path):
                                                     save_every=2)])  # compile, warm up
         s = Scene(rows=20, cols=20, n_steps=2000, save_every=1, k_struct=5000.0,
                   k_shear=1000.0, k_bend=100.0)
-        base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-        build_shard({str(tmp_path)!r}, cfg, 0, [s])
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        open("/proc/self/clear_refs", "w").write("5")  # peak RSS := current RSS
+        base = status("VmRSS")
+        rec = build_shard({str(tmp_path)!r}, cfg, 0, [s])
+        assert rec["scenes"] == [0], rec["rejected"]
+        peak = status("VmHWM")
         print(json.dumps({{"grew": peak - base,
                           "estimate": scene_memory(s.rows, s.cols, s.n_frames)}}))
     """))
