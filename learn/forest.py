@@ -20,7 +20,7 @@ Defaults, chosen by measurement (docs/models.md): 32 trees of depth 12, sqrt(fea
 split, half the rows per tree. On the tiny features (43k rows per rank, 159 features), trees
 grown that way took 0.9 s each against 23 s at full depth on every feature, with the same
 held-out error (RMSE 1.28 in target std units, scene-held-out, for both), so
-`swatch train FEATS --model forest` on 2 ranks finishes within a minute.
+`swatch train FEATS --model forest` on 2 ranks finishes within a minute (16.5 s measured).
 """
 
 from __future__ import annotations
