@@ -234,7 +234,7 @@ def prepare(dataset: str | Path, set_name: str = DEFAULT_SET, target: str = "a_p
     fr = check_fractions(split_fractions)
     if limit is not None:
         check_pass_memory(ds, fs, target, every, max_per_scene, limit)
-        _LIMIT["bytes"] = int(limit.bytes)
+    _LIMIT["bytes"] = int(limit.bytes) if limit is not None else 0  # this pass's backstop
     opts = {"feature_set": fs.to_dict(), "target": target, "every": int(every),
             "max_per_scene": None if max_per_scene is None else int(max_per_scene),
             "include_pinned": bool(include_pinned),
