@@ -11,31 +11,58 @@ Pickle is never loaded. Before any parser sees a weights file it must be a compl
 opcode 0x80 or any non-zip bytes), a truncated or altered file, and unknown skops types are
 refused with an error naming the file, before anything is deserialised. Weights are written
 first (temp name + rename), model.json last, so a reader never trusts a half-written model.
+
+model.json records the library versions the model was trained with (`libraries`). A k-NN or
+forest model (a skops document of scikit-learn objects) trained under another scikit-learn
+major.minor is refused: scikit-learn keeps no compatibility promise for its estimators' inner
+state across minor versions (e.g. 1.3 added a field to the tree node records), and a model
+that loads but predicts from misread state is worse than a refusal. Retrain, or install the
+recorded version; `SWATCH_ALLOW_SKLEARN_MISMATCH=1` loads it anyway with a warning. A model
+that records no versions (written before they were recorded) loads with a warning.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib
 import io
 import json
+import os
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
-from learn.forest import ForestRegressor
-from learn.knn import KNNRegressor
-from learn.linear import RidgeRegressor
-from learn.mlp import MLPRegressor
 from swatch.atomic import write_bytes_atomic
 
 FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
-#: kind -> (estimator class, weights file name)
-KINDS = {"linear": (RidgeRegressor, "weights.npz"), "knn": (KNNRegressor, "model.skops"),
-         "forest": (ForestRegressor, "model.skops"), "mlp": (MLPRegressor, "weights.pt")}
+#: kind -> weights file name
+WEIGHTS = {"linear": "weights.npz", "knn": "model.skops", "forest": "model.skops",
+           "mlp": "weights.pt"}
+_CLASSES = {"linear": ("learn.linear", "RidgeRegressor"), "knn": ("learn.knn", "KNNRegressor"),
+            "forest": ("learn.forest", "ForestRegressor"), "mlp": ("learn.mlp", "MLPRegressor")}
+
+
+class _Kinds(Mapping):
+    """kind -> (estimator class, weights file name); a class is imported when first asked
+    for, so a linear model never pays for importing torch (2.6 s of CPU) or scikit-learn."""
+
+    def __getitem__(self, kind: str):
+        mod, name = _CLASSES[kind]
+        return getattr(importlib.import_module(mod), name), WEIGHTS[kind]
+
+    def __iter__(self):
+        return iter(WEIGHTS)
+
+    def __len__(self) -> int:
+        return len(WEIGHTS)
+
+
+KINDS = _Kinds()
 #: The only non-default skops types a model file may contain (skops trusts plain sklearn
 #: estimators and numpy/builtin containers itself). Anything else is refused by name.
 SKOPS_TRUSTED = (
@@ -59,6 +86,57 @@ def swatch_version() -> str:
         return metadata.version("swatch")
     except metadata.PackageNotFoundError:
         return "unknown"
+
+
+#: distributions whose versions model.json records
+LIBRARIES = ("numpy", "scikit-learn", "skops", "torch", "h5py", "numba", "mpi4py")
+
+
+def library_versions() -> dict:
+    """Installed versions of the libraries a model depends on (and Python's)."""
+    import platform
+
+    out = {"python": platform.python_version()}
+    for name in LIBRARIES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _major_minor(version: str | None) -> tuple[int, ...] | None:
+    try:
+        return tuple(int(t) for t in str(version).split(".")[:2])
+    except ValueError:
+        return None
+
+
+def check_sklearn_version(meta: dict, where) -> None:
+    """Refuse a skops model trained under another scikit-learn major.minor (see the module
+    docstring); warn when the model records no versions or the override is set."""
+    import sys
+
+    import sklearn
+
+    rec = (meta.get("libraries") or {}).get("scikit-learn")
+    have = sklearn.__version__
+    if rec is None:
+        print(f"swatch: warning: {where}: model.json records no scikit-learn version (a model "
+              f"from before versions were recorded); loading it under {have}", file=sys.stderr)
+        return
+    if _major_minor(rec) == _major_minor(have):
+        return
+    msg = (f"{where}: trained under scikit-learn {rec}, this is {have}: scikit-learn "
+           "estimators are not portable across major.minor versions (their inner state "
+           "changes), so this model could load and predict wrongly")
+    if os.environ.get("SWATCH_ALLOW_SKLEARN_MISMATCH"):
+        print(f"swatch: warning: {msg}; loading it anyway (SWATCH_ALLOW_SKLEARN_MISMATCH)",
+              file=sys.stderr)
+        return
+    raise ModelError(f"{msg}: refusing it. Retrain it with `swatch train`, or install "
+                     f"scikit-learn {'.'.join(map(str, _major_minor(rec) or ()))}.x "
+                     "(SWATCH_ALLOW_SKLEARN_MISMATCH=1 loads it at your own risk)")
 
 
 def make_estimator(kind: str, params: dict | None = None):
@@ -107,13 +185,14 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
         raise ModelError(f"the {kind} estimator is not fitted")
     path.mkdir(parents=True, exist_ok=True)
     data = _weights_bytes(estimator)
-    wname = KINDS[kind][1]
+    wname = WEIGHTS[kind]
     doc = dict(meta or {})
     fs = doc.get("feature_set")
     if fs is not None and not isinstance(fs, dict):
         doc["feature_set"] = fs.to_dict()
     doc.update({
         "format_version": FORMAT_VERSION, "swatch_version": swatch_version(), "kind": kind,
+        "libraries": library_versions(),
         "params": estimator.get_params(), "n_features": int(estimator.n_features_in_),
         "n_outputs": int(estimator.n_outputs_),
         "weights": {"file": wname, "sha256": _sha256_bytes(data), "bytes": len(data)},
@@ -121,7 +200,7 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
     write_bytes_atomic(path / wname, data)
     write_bytes_atomic(path / MODEL_JSON, (json.dumps(doc, indent=1, sort_keys=True, default=_json)
                                       + "\n").encode())
-    for other in {w for _, w in KINDS.values()} - {wname}:  # a previous model of another kind
+    for other in set(WEIGHTS.values()) - {wname}:  # a previous model of another kind
         (path / other).unlink(missing_ok=True)
     return doc
 
@@ -299,11 +378,13 @@ def load_model(path: str | Path, feature_set=None) -> LoadedModel:
     meta = read_meta(path)
     if feature_set is not None:
         check_feature_set(meta, feature_set, path)
-    wname = meta["weights"].get("file", KINDS[meta["kind"]][1])
-    if wname != KINDS[meta["kind"]][1]:
+    wname = meta["weights"].get("file", WEIGHTS[meta["kind"]])
+    if wname != WEIGHTS[meta["kind"]]:
         raise ModelError(f"{path / MODEL_JSON}: weights file {wname!r} is not the "
-                         f"{meta['kind']} format {KINDS[meta['kind']][1]!r}")
+                         f"{meta['kind']} format {WEIGHTS[meta['kind']]!r}")
     file = path / wname
+    if meta["kind"] in ("knn", "forest"):
+        check_sklearn_version(meta, path / MODEL_JSON)
     data = _read_weights(file, meta["weights"])
     try:
         est = _decode(meta["kind"], dict(meta["params"]), data, meta, file)
