@@ -324,8 +324,9 @@ class PhysicsMethod(Method):
             return coarse_surrogate(scene, self.factor)
         return dt_surrogate(scene, 1 if self.what == "physics" else self.factor)
 
-    def run(self, scene_data, n_steps: int, frame_every: int = 0, time_it: bool = True
-            ) -> MethodRun:
+    def run(self, scene_data, n_steps: int, frame_every: int = 0, on_chunk=None,
+            time_it: bool = True) -> MethodRun:
+        """One compiled run (a stop waits for it: the physics is the cheap method)."""
         sur = self.surrogate(scene_data.scene)
         run = run_surrogate(sur, scene_data, n_steps, frame_every)
         if time_it:

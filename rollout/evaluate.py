@@ -38,9 +38,11 @@ from pathlib import Path
 
 import numpy as np
 
+from swatch import signals
 from swatch.atomic import write_bytes_atomic, write_json_atomic
 from swatch.errors import EXPECTED_ERRORS
 from swatch.mpi import abort_on_error, collective_error, dynamic_items, rank_env_threads, world
+from swatch.progress import SharedProgress
 
 FORMAT_VERSION = 1
 #: rel_rmse is recorded at this many log-spaced steps per decade (plus 1-2-5 and the horizon)
@@ -125,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-every", type=int, default=0, metavar="E",
                    help="frames for the report's cloth figures every E steps on one scene per "
                         "dataset (default: steps / 50)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (pairs done) and no per-pair lines")
     return p
 
 
@@ -302,9 +306,14 @@ def write_frames(path: Path, run, scene_data) -> None:
     write_bytes_atomic(path, buf.getvalue())
 
 
+class _Abandoned(Exception):
+    """A pair given up mid-rollout on a stop request (nothing of it was written)."""
+
+
 def do_pair(method, ref: SceneRef, dataset, horizon: int, frame_every: int,
-            store: Store, long: bool) -> dict:
-    """One (method, scene) pair: reuse its record if the fingerprint matches, else run it."""
+            store: Store, long: bool) -> dict | None:
+    """One (method, scene) pair: reuse its record if the fingerprint matches, else run it.
+    None when a stop signal abandoned it at a chunk boundary (its record is not written)."""
     sd = dataset.read_scene(ref.index)
     fp = fingerprint(method, ref, scene_fingerprint(sd.scene), horizon, frame_every)
     path = store.path(method.name, ref, long)
@@ -312,8 +321,16 @@ def do_pair(method, ref: SceneRef, dataset, horizon: int, frame_every: int,
     fpath = store.frames_path(method.name, ref)
     if rec is not None and (not frame_every or fpath.is_file()):
         return rec
+
+    def on_chunk(_n: int) -> None:
+        if signals.requested():
+            raise _Abandoned
+
     t0 = time.perf_counter()
-    run = method.run(sd, horizon, frame_every=frame_every)
+    try:
+        run = method.run(sd, horizon, frame_every=frame_every, on_chunk=on_chunk)
+    except _Abandoned:
+        return None
     res, timing = result_of(run, horizon)
     timing["wall_seconds"] = time.perf_counter() - t0
     if frame_every and run.frame_steps is not None:
@@ -380,25 +397,43 @@ def make_plan(a: argparse.Namespace) -> Plan:
     return Plan(methods, datasets, refs, show, settings, objs)
 
 
-def run_pairs(pairs: list[tuple[int, int, bool]], plan: Plan, store: Store, comm) -> dict:
-    """Work through (method index, scene index, long) pairs dynamically; rank 0 gets all."""
+def run_pairs(pairs: list[tuple[int, int, bool]], plan: Plan, store: Store, comm,
+              progress: bool = True) -> dict:
+    """Work through (method index, scene index, long) pairs dynamically; rank 0 gets all.
+
+    On a stop signal no rank takes another pair, the pairs in progress are abandoned at their
+    next chunk of steps, and `signals.Preempted` is raised on every rank: completed pairs'
+    records are kept, so rerunning the command computes only the rest."""
     dsets = {t: d for t, d, *_ in plan.datasets}
     st = plan.settings
     done = {}
     rank, size = comm.Get_rank(), comm.Get_size()
-    for k in dynamic_items(comm, len(pairs)):
+    kind = "long runs" if pairs and pairs[0][2] else "pairs"
+    bar = SharedProgress(comm, len(pairs), progress, f"evaluate {kind}", unit="pair")
+    for k in dynamic_items(comm, len(pairs), stop=signals.requested):
         mi, si, long = pairs[k]
         m, ref = plan.methods[mi], plan.refs[si]
         frames = st.frame_every if (ref.key in plan.show and not long) else 0
         horizon = st.long if long else st.steps
         rec = do_pair(m, ref, dsets[ref.dataset], horizon, frames, store, long)
+        if rec is None:  # abandoned on a stop request
+            continue
         done[k] = rec
+        bar.add(1)
         r = rec["result"]
         e = r["rel_rmse_at"].get(str(min(1000, horizon)))
-        print(f"[{rank}/{size}] {m.name} {ref.key}{' long' if long else ''}: stable "
-              f"{r['stable_steps']}/{horizon} ({r['stop_reason'] or 'ok'}), rel_rmse@"
-              f"{min(1000, horizon)} {'-' if e is None else f'{e:.3g}'}", flush=True)
+        if progress:
+            print(f"[{rank}/{size}] {m.name} {ref.key}{' long' if long else ''}: stable "
+                  f"{r['stable_steps']}/{horizon} ({r['stop_reason'] or 'ok'}), rel_rmse@"
+                  f"{min(1000, horizon)} {'-' if e is None else f'{e:.3g}'}", flush=True)
+    bar.finish()
     parts = comm.gather(done, root=0)
+    n_done = comm.bcast(sum(len(p) for p in parts) if rank == 0 else None, root=0)
+    if n_done < len(pairs):
+        raise signals.Preempted(
+            f"{n_done} of {len(pairs)} {kind} evaluated and kept under {store.out}, the ones "
+            "in progress abandoned, no evaluation.json yet; rerun the same command to resume",
+            signals.agreed(comm))
     if rank != 0:
         return {}
     out = {}
@@ -489,18 +524,18 @@ def _work_order(plan: Plan, pairs, long: bool) -> list[tuple[int, int, bool]]:
                                  -plan.scenes[p[1]].n_vertices, p[1], p[0]))
 
 
-def evaluate(plan: Plan, out: Path, comm) -> dict | None:
+def evaluate(plan: Plan, out: Path, comm, progress: bool = True) -> dict | None:
     """The whole evaluation on `comm`; returns evaluation.json's content on rank 0."""
     t0 = time.perf_counter()
     store = Store(out)
     _one_thread()
     nm, ns = len(plan.methods), len(plan.refs)
     order = _work_order(plan, [(mi, si) for mi in range(nm) for si in range(ns)], False)
-    got = run_pairs(order, plan, store, comm)
+    got = run_pairs(order, plan, store, comm, progress)
     first = {(order[k][0], order[k][1]): rec for k, rec in got.items()}
     cands = comm.bcast(long_candidates(plan, first) if comm.Get_rank() == 0 else None, root=0)
     lorder = _work_order(plan, cands, True)
-    lgot = run_pairs(lorder, plan, store, comm)
+    lgot = run_pairs(lorder, plan, store, comm, progress)
     if comm.Get_rank() != 0:
         return None
     long = {(lorder[k][0], lorder[k][1]): rec for k, rec in lgot.items()}
@@ -525,7 +560,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         return collective_error(comm, "evaluate", msg)
     with abort_on_error(comm):
-        doc = evaluate(plan, a.out, comm)
+        doc = evaluate(plan, a.out, comm, progress=not a.no_progress)
         if doc is not None:
             n = len(doc["results"])
             nl = sum(r["long"] is not None for r in doc["results"])

@@ -90,7 +90,10 @@ class Method:
                 "spec": self.spec, "capacity": self.capacity,
                 "fingerprint": self.fingerprint()}
 
-    def run(self, scene_data, n_steps: int, frame_every: int = 0) -> MethodRun:
+    def run(self, scene_data, n_steps: int, frame_every: int = 0, on_chunk=None
+            ) -> MethodRun:
+        """Roll out; `on_chunk(steps_done)`, if the method steps in chunks, is called between
+        them and may raise to abandon the run (a stop signal)."""
         raise NotImplementedError  # pragma: no cover
 
 
@@ -183,11 +186,12 @@ class EngineMethod(Method):
             return None
         return {"dataset_json_sha256": src["dataset_json_sha256"], "splits": splits}
 
-    def run(self, scene_data, n_steps: int, frame_every: int = 0) -> MethodRun:
+    def run(self, scene_data, n_steps: int, frame_every: int = 0, on_chunk=None
+            ) -> MethodRun:
         from rollout.engine import rollout
 
         res = rollout(self.model, scene_data, 0, n_steps, every=frame_every,
-                      keep_frames=frame_every > 0)
+                      keep_frames=frame_every > 0, on_chunk=on_chunk)
         n = len(res.rmse)
         run = MethodRun(horizon=n_steps, steps=np.arange(1, n + 1), rmse=res.rmse,
                         stretch=res.stretch, stable_steps=res.stable_steps,

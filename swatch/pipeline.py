@@ -213,7 +213,8 @@ def check_commands(cmds: list[tuple[str, str, list[str]]], path: str | Path) -> 
 
 
 #: the stages whose command takes --no-progress
-_PROGRESS = ("factory.generate", "learn.dataset", "swatch.train_cmd", "rollout.cli")
+_PROGRESS = ("factory.generate", "learn.dataset", "swatch.train_cmd", "rollout.cli",
+             "rollout.evaluate")
 STAMP = ".pipeline.json"
 
 

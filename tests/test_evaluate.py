@@ -188,6 +188,34 @@ def test_killed_evaluation_resumes_to_the_same_result(setup, full, tmp_path):
     assert strip_timing(doc) == strip_timing(full)
 
 
+def test_sigterm_stops_a_two_rank_evaluation_that_resumes_to_the_same_result(setup, full,
+                                                                              tmp_path):
+    """Preemption: SIGTERM to both ranks partway (as SLURM's step daemon sends it) stops the
+    evaluation at its next pair or chunk boundary with exit status 75, rank 0 says what was
+    kept, no evaluation.json is written; rerunning the same command computes the rest and
+    equals the uninterrupted evaluation apart from timings."""
+    from jobctl import Job
+
+    from swatch.signals import PREEMPTED
+
+    out = tmp_path / "stopped"
+    cmd = ["evaluate", *args(setup, out), "--no-progress"]
+    job = Job(2, cmd)
+    job.wait_for(lambda: len(list((out / "records").rglob("*.json"))) >= 2,
+                 what="two finished pairs")
+    job.stop_ranks(signal.SIGTERM)
+    rc = job.finish()
+    assert rc == PREEMPTED, (rc, job.stderr[-3000:])
+    assert job.stderr.count("stopped by SIGTERM") == 1 and "Traceback" not in job.stderr
+    assert "evaluated and kept under" in job.stderr
+    assert not (out / "evaluation.json").exists()
+    kept = len(list((out / "records").rglob("*.json")))
+    assert kept >= 2
+    run_swatch(2, *cmd, timeout=300)
+    doc = json.loads((out / "evaluation.json").read_text())
+    assert strip_timing(doc) == strip_timing(full)
+
+
 def test_changed_model_is_recomputed(setup, full, tmp_path):
     """A record is reused only while the method is unchanged (model.json's sha256)."""
     out = tmp_path / "changed"
