@@ -2,12 +2,20 @@
 
 For each cloth size, a cloth hanging from its top edge is stepped by: the compiled solver
 (`simulate`, the baseline: one compiled loop over all steps); the physics as the model through
-the rollout engine (`rollout.engine.rollout`, what every learned model pays for the Python
-loop); and the model part of a learned step (features + prediction + integration, the
-engine's `cost`) for the ridge model, the 3x128 MLP through torch and through a numpy forward
-pass of the same weights (the inference-path choice), and the learned spring law. Costs are
-CPU microseconds per solver step, measured on the ground-truth states so no model can blow up
-mid-benchmark; `speedup` is solver cost / model cost (above 1 beats the physics).
+the rollout engine's Python loop (`rollout(..., use_compiled=False)`, what every model without
+a compiled loop pays); and the model part of a learned step (features + prediction +
+integration, the engine's `cost`) for the ridge model, the 3x128 MLP through torch and through
+a numpy forward pass of the same weights (the inference-path choice), and the learned spring
+law. Those costs are CPU microseconds per solver step, measured on the ground-truth states so
+no model can blow up mid-benchmark; `speedup` is solver cost / model cost (above 1 beats the
+physics).
+
+Compiled loops (`rollout.compiled`, the engine's default for the models numba expresses): the
+physics, the material-scaled and material-blind spring laws and forcenet networks of the
+widths x depths asked for (`--forcenet`), each timed as the engine times it (`cost` of a
+rollout from the scene's start: CPU time of the chunks only). A forcenet's cost does not depend
+on its weights; the bench's networks get random hidden layers and an output layer solved by
+least squares on the scene's own short run, so they stay stable for the timed steps.
 """
 
 from __future__ import annotations
@@ -96,7 +104,35 @@ def _model_step_us(model, scene, states, repeats: int) -> float:
     return 1e6 * best / len(states)
 
 
-def bench_size(n: int, steps: int, repeats: int, fs_name: str, seed: int) -> dict:
+def _bench_forcenet(sd, hidden: int, depth: int, activation: str, seed: int):
+    """A forcenet of this shape fitted to the scene's own run by its output layer only."""
+    from learn.forcenet import ForceNet, _normalisation, states_from_frames
+    from learn.mlp import _Reducer
+
+    blocks = [states_from_frames(sd)]
+    est = ForceNet(hidden=hidden, depth=depth, activation=activation, seed=seed)
+    est.stats_ = _normalisation(blocks, None)
+    est.nets_ = est._new_nets()
+    est._solve_output(est.nets_, blocks, _Reducer(None, "mpi"))
+    est.nets_.eval()
+    return est
+
+
+def _compiled_us(model, sd, steps: int, repeats: int) -> tuple[float, bool]:
+    """CPU us per step of the model's compiled rollout (the engine's own cost) and whether it
+    stayed stable over the timed steps."""
+    from rollout.engine import rollout
+
+    best, ok = np.inf, True
+    for _ in range(repeats):
+        r = rollout(model, sd, n_steps=steps, every=0, keep_frames=False)
+        best = min(best, r.cpu_seconds / r.timed_steps)
+        ok = ok and r.stable_steps == steps
+    return 1e6 * best, ok
+
+
+def bench_size(n: int, steps: int, repeats: int, fs_name: str, seed: int,
+               forcenets: list[tuple[int, int]] = (), activation: str = "silu") -> dict:
     from factory.scene import Scene
     from factory.shards import SceneData
     from factory.solver import Physics, simulate
@@ -118,13 +154,26 @@ def bench_size(n: int, steps: int, repeats: int, fs_name: str, seed: int) -> dic
     tr = simulate(scene.replace(save_every=steps // 10))
     sd = SceneData(index=0, scene=scene, x=tr.x, v=tr.v, a_pre=tr.a_pre, rest=tr.rest,
                    pinned=tr.pinned)
-    eng = min(rollout(PhysicsModel(), sd, n_steps=steps, every=0, keep_frames=False
-                      ).cpu_seconds for _ in range(repeats)) / steps * 1e6
+    eng = min(rollout(PhysicsModel(), sd, n_steps=steps, every=0, keep_frames=False,
+                      use_compiled=False).cpu_seconds for _ in range(repeats)) / steps * 1e6
     row = {"size": f"{n}x{n}", "vertices": n * n, "solver_us": solver,
-           "engine_physics_us": eng, "models_us": {}}
+           "engine_physics_us": eng, "models_us": {}, "compiled_us": {}, "compiled_stable": {}}
     models, row["mlp_paths_rel_diff"] = _models(scene, fs_name, seed)
     for name, model in models.items():
         row["models_us"][name] = _model_step_us(model, scene, states, repeats)
+    from learn.spring import SpringBasis, SpringLaw
+
+    blind = SpringLaw(SpringBasis(material=False)).fit_scenes([sd])
+    compiled = {"physics": PhysicsModel(), "spring law": models["spring law"],
+                "spring law (blind)": blind}
+    for h, d in forcenets:
+        compiled[f"forcenet {d}x{h}"] = _bench_forcenet(sd, h, d, activation, seed)
+    for name, model in compiled.items():
+        us, ok = _compiled_us(model, sd, steps, repeats)
+        row["compiled_us"][name], row["compiled_stable"][name] = us, ok
+    # the solver again, after the compiled rows (load on a shared machine drifts)
+    again = min(_timed(lambda: simulate(scene)) for _ in range(repeats)) / steps * 1e6
+    row["solver_us"] = min(solver, again)
     return row
 
 
@@ -142,15 +191,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="set_name", default="stencil-k5b1-wind",
                     help="feature set of the per-vertex models")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--forcenet", nargs="*", default=["1x8", "1x16", "2x16"],
+                    metavar="DxW", help="forcenet shapes, depth x width like the MLP's 3x128 "
+                                        "(1x8 1x16 2x16)")
+    ap.add_argument("--activation", default="silu", help="forcenet activation (silu)")
     ap.add_argument("--json", help="also write the results here")
     a = ap.parse_args(argv)
+    try:
+        shapes = [(int(w), int(d)) for d, w in (t.lower().split("x") for t in a.forcenet)]
+    except ValueError:
+        ap.error(f"--forcenet {a.forcenet}: shapes are DEPTHxWIDTH, e.g. 1x16")
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):  # numpy was imported before OPENBLAS_NUM_THREADS could apply
-        rows = [bench_size(n, a.steps, a.repeats, a.set_name, a.seed) for n in a.sizes]
+        rows = [bench_size(n, a.steps, a.repeats, a.set_name, a.seed, shapes, a.activation)
+                for n in a.sizes]
     names = list(rows[0]["models_us"])
     print(f"us per solver step (CPU, one thread); (x) = compiled solver cost / this cost; "
-          f"per-vertex models on {a.set_name}")
+          f"per-vertex models on {a.set_name}; engine+physics = the Python loop")
     print(f"{'cloth':>6} {'solver':>8} {'engine+physics':>16} "
           + " ".join(f"{m:>18}" for m in names))
     for r in rows:
@@ -159,6 +217,15 @@ def main(argv: list[str] | None = None) -> int:
         e = r["engine_physics_us"]
         print(f"{r['size']:>6} {s:8.1f} {e:8.1f} ({s / e:5.3f}) "
               + " ".join(f"{c:>18}" for c in cells))
+    cnames = list(rows[0]["compiled_us"])
+    print("\ncompiled whole-rollout loops (engine cost, us per step; (x) = solver / this; "
+          "* = left the stability bounds within the timed steps)")
+    print(f"{'cloth':>6} {'solver':>8} " + " ".join(f"{m:>20}" for m in cnames))
+    for r in rows:
+        s = r["solver_us"]
+        cells = [f"{us:9.1f} ({s / us:5.3f}){'' if r['compiled_stable'][m] else '*'}"
+                 for m, us in r["compiled_us"].items()]
+        print(f"{r['size']:>6} {s:8.1f} " + " ".join(f"{c:>20}" for c in cells))
     for r in rows:
         t, nmp = r["models_us"]["mlp (torch)"], r["models_us"]["mlp (numpy)"]
         print(f"{r['size']}: MLP inference torch / numpy = {t / nmp:.2f} (predictions agree "

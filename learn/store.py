@@ -4,7 +4,8 @@
                          checksum, metrics, training time / ranks, versions, weights sha256
     MODEL/weights.npz    linear: plain arrays, read with numpy allow_pickle=False
     MODEL/model.skops    knn / forest: skops document, loaded with an explicit allow-list
-    MODEL/weights.pt     mlp: a torch state_dict, read with torch.load(weights_only=True)
+    MODEL/weights.pt     mlp, forcenet: a torch state_dict, read with
+                         torch.load(weights_only=True)
 
 Pickle is never loaded. Before any parser sees a weights file it must be a complete zip archive
 (all three formats are zips) whose sha256 matches model.json: a pickle payload (protocol
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from learn.forcenet import ForceNet
 from learn.forest import ForestRegressor
 from learn.knn import KNNRegressor
 from learn.linear import RidgeRegressor
@@ -35,7 +37,8 @@ FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
 #: kind -> (estimator class, weights file name)
 KINDS = {"linear": (RidgeRegressor, "weights.npz"), "knn": (KNNRegressor, "model.skops"),
-         "forest": (ForestRegressor, "model.skops"), "mlp": (MLPRegressor, "weights.pt")}
+         "forest": (ForestRegressor, "model.skops"), "mlp": (MLPRegressor, "weights.pt"),
+         "forcenet": (ForceNet, "weights.pt")}
 #: The only non-default skops types a model file may contain (skops trusts plain sklearn
 #: estimators and numpy/builtin containers itself). Anything else is refused by name.
 SKOPS_TRUSTED = (
@@ -84,7 +87,7 @@ def _weights_bytes(est) -> bytes:
         import skops.io as sio
 
         return sio.dumps(est.to_state())
-    elif est.kind == "mlp":
+    elif est.kind in ("mlp", "forcenet"):
         import torch
 
         torch.save(est.to_state(), buf)

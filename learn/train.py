@@ -81,6 +81,9 @@ def train_model(feats_path: str | Path, kind: str, params: dict | None, out: str
     if pushforward and (kind != "mlp" or dataset is None):
         raise ValueError("pushforward training is for --model mlp and needs --dataset (the "
                          "physics relabels the states the model reaches)")
+    if kind == "forcenet":
+        raise ValueError("forcenet trains on whole states, not feature rows: use `swatch "
+                         "train DATASET --model forcenet` (learn.forcenet.train_forcenet)")
     feats = FeatureData(feats_path)
     feats.require_intact(comm)  # a changed feature shard must not train silently
     est = make_estimator(kind, params)
@@ -189,7 +192,7 @@ def build_parser(extra_kinds: tuple[str, ...] = ()) -> argparse.ArgumentParser:
                "--dataset data/ adds states perturbed by 1% of the rest spacing, labelled "
                "by the physics. Rerunning an interrupted mlp run resumes from its checkpoint.")
     p.add_argument("feats", help="feature directory written by `swatch features`")
-    p.add_argument("--model", required=True, choices=sorted(KINDS) + sorted(extra_kinds),
+    p.add_argument("--model", required=True, choices=sorted(set(KINDS) | set(extra_kinds)),
                    help="model family")
     p.add_argument("--out", required=True, help="model directory to write")
     p.add_argument("--seed", type=int, default=0, help="seed of trees / MLP init / noise")
@@ -263,11 +266,12 @@ def params_from_args(args: argparse.Namespace) -> dict:
         val = getattr(args, flag)
         if val is None:
             continue
-        if kind != args.model:
+        # forcenet shares the mlp group's network and optimiser options
+        if kind != args.model and not (kind == "mlp" and args.model == "forcenet"):
             raise SystemExit(f"swatch train: error: --{flag.replace('_', '-')} is a {kind} option, "
                              f"not for --model {args.model}")
         params[name] = val
-    if args.model in ("forest", "mlp"):
+    if args.model in ("forest", "mlp", "forcenet"):
         params["seed"] = args.seed
     return params
 

@@ -35,6 +35,13 @@ once per chunk, not once per step: on a 10x10 cloth per-step clock reads and `np
 blocks charged the physics 103-116 us a step for 72 us of work. Kernels are compiled before
 the clock starts (`_warm_up`), so the first rollout of a process is not charged for numba's
 compilation.
+
+Compiled loops: for the physics, the spring laws and forcenet (`rollout.compiled`), a chunk
+is one numba call that runs every step and substep and copies each state into the chunk's
+buffers (that copy is inside the clock); the checks and the result are the same as for the
+Python loop, which remains for every other model and for boundary layers. Without it the
+loop's fixed cost of about 10 us a step, not the model, decided cost comparisons on small
+cloths (physics through the Python loop: 0.34x the compiled solver at 10x10).
 """
 
 from __future__ import annotations
@@ -46,7 +53,7 @@ import numpy as np
 
 from factory.cloth import ring_distance
 from factory.solver import Physics, simulate
-from rollout import metrics
+from rollout import compiled, metrics
 from rollout.models import RolloutModel
 
 
@@ -173,20 +180,54 @@ def _warm_up(model: RolloutModel, phys: Physics, scene, pinned: np.ndarray, x: n
         predict = model.bind(scene, pinned)
         predict(x.copy(), v.copy(), t)  # the start state's layout
         predict(x1, v1, t)  # and the layout of every stepped state (the solver's views)
+        stepper = compiled.stepper_for(model, scene, x, v, 1)
+        if stepper is not None:  # the compiled whole-rollout loop, on its own state
+            stepper.run(int(round(t / scene.dt)), 1)
 
 
 #: steps the model advances between two clock readings (and between two rounds of checks)
 CHUNK = 64
 
 
+def _python_chunk(predict, phys, x, v, n, m, s0, dt, kind, K, c, sub_offsets, ring, visited,
+                  evals, rate):
+    """m steps of the Python loop (models without a compiled loop, or boundary layers):
+    predict at every substep (once per K steps for dv_K), integrate with the solver; append
+    every state to `visited`. Returns the last state, the evaluation count and the rate."""
+    for q in range(n, n + m):
+        t = (s0 + q) * dt
+        if kind == "dv" and q % K == 0:  # a super-step: dv over K steps -> a_post
+            rate = predict(x, v, t) * (1.0 / (K * dt))
+            evals += 1
+        for off in sub_offsets:
+            tj = t + off
+            if kind == "a_pre":
+                a = predict(x, v, tj)
+                evals += 1
+            else:  # add back the damping the solver is about to subtract
+                if kind == "a_post":
+                    rate = predict(x, v, tj)
+                    evals += 1
+                a = v * c + rate
+            if ring is not None:
+                a = np.array(a, dtype=np.float64)
+                a[ring] = phys.accel_pre(x, v, tj)[ring]
+            x, v = phys.step(x, v, a, tj)
+        visited.append((x, v))
+    return x, v, evals, rate
+
+
 def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int = 1000, *,
             every: int = 10, boundary_layers: int = 0, exact_start: bool = True,
-            keep_frames: bool = True) -> RolloutResult:
+            keep_frames: bool = True, use_compiled: bool = True) -> RolloutResult:
     """Roll `model` out on one scene for `n_steps` steps of `dt` from `start_frame`.
 
     `scene_data` is a `factory.shards.SceneData` (any object with `index`, `scene`, `x`, `v`,
     `pinned`). Frames are kept every `every` steps (0: only the start and the end) plus the
     last stable state. Returns a `RolloutResult`; never raises for an unstable model.
+    A model with a compiled loop (`rollout.compiled.stepper_for`: the physics, spring laws,
+    forcenet) advances each chunk in one numba call unless `use_compiled=False` or boundary
+    layers are asked for; the result has the same fields, checks and cost accounting.
     """
     scene = scene_data.scene
     if n_steps < 1:
@@ -220,6 +261,8 @@ def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int 
     if kind not in ("a_pre", "a_post", "dv"):
         raise ValueError(f"model {model.name}: unknown target kind {kind!r}")
     sub_offsets = [j * scene.dt_sub for j in range(scene.substeps)]
+    stepper = (compiled.stepper_for(model, scene, x, v, CHUNK)
+               if use_compiled and not use_ring and kind == "a_pre" else None)
 
     rmse = np.full(n_steps, np.nan)
     stretch = np.full(n_steps, np.nan)
@@ -234,32 +277,22 @@ def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int 
     stop: str | None = None
     rate = np.zeros_like(x)
     while n < n_steps and stop is None:
-        m = min(CHUNK, n_steps - n)
+        m = min(CHUNK if stepper is None else stepper.chunk, n_steps - n)
         visited = []
         # ---- the model's work: m steps between two clock readings
         with np.errstate(all="ignore"):
             c0 = time.process_time()
-            for q in range(n, n + m):
-                t = (s0 + q) * dt
-                if kind == "dv" and q % K == 0:  # a super-step: dv over K steps -> a_post
-                    rate = predict(x, v, t) * (1.0 / (K * dt))
-                    evals += 1
-                for off in sub_offsets:
-                    tj = t + off
-                    if kind == "a_pre":
-                        a = predict(x, v, tj)
-                        evals += 1
-                    else:  # add back the damping the solver is about to subtract
-                        if kind == "a_post":
-                            rate = predict(x, v, tj)
-                            evals += 1
-                        a = v * c + rate
-                    if use_ring:
-                        a = np.array(a, dtype=np.float64)
-                        a[ring] = phys.accel_pre(x, v, tj)[ring]
-                    x, v = phys.step(x, v, a, tj)
-                visited.append((x, v))
+            if stepper is not None:  # one compiled call for the whole chunk
+                stepper.run(s0 + n, m)
+                evals += m * len(sub_offsets)
+            else:
+                x, v, evals, rate = _python_chunk(predict, phys, x, v, n, m, s0, dt, kind, K,
+                                                  c, sub_offsets, ring if use_ring else None,
+                                                  visited, evals, rate)
             cpu += time.process_time() - c0
+        if stepper is not None:
+            visited = stepper.visited(m)
+            x, v = visited[-1]
         timed += m
         # ---- the ground truth beside it and the checks (outside the model's cost)
         fin = np.empty(m, dtype=bool)

@@ -1,4 +1,5 @@
-"""What a rollout can step with: the physics itself, a trained per-vertex model, a spring law.
+"""What a rollout can step with: the physics itself, a trained per-vertex model, a spring law,
+a force network (`learn.forcenet`).
 
 A rollout model is bound to one scene (`bind(scene, pinned)`) and then maps a state to its
 prediction `(V, 3)` in the units of its `target`:
@@ -88,7 +89,8 @@ class LearnedModel(RolloutModel):
 
 
 def load_rollout_model(spec: str | Path) -> RolloutModel:
-    """`physics`, a spring-law directory (`learn.spring`), or any `learn.store` model dir."""
+    """`physics`, a spring-law directory (`learn.spring`), or any `learn.store` model dir
+    (a forcenet directory loads as the `learn.forcenet.ForceNet` itself)."""
     if str(spec) == "physics":
         return PhysicsModel()
     path = Path(spec)
@@ -108,5 +110,8 @@ def load_rollout_model(spec: str | Path) -> RolloutModel:
 
         return SpringLaw.load(path)
     from learn.store import load_model
+
+    if kind == "forcenet":  # a force network is its own rollout model (compiled kernel)
+        return load_model(path).estimator
 
     return LearnedModel(load_model(path), name=str(kind))

@@ -6,6 +6,10 @@ hands the fresh model to `rollout.dagger.run_dagger`, which rolls it out on trai
 relabels the drifted states with the physics, retrains, and records each round in model.json.
 `--model spring` fits the conservative spring law (`learn.spring`) on the train-split scenes
 of FEATS, read from the source dataset (it needs states along springs, not box features).
+`--model forcenet` trains the learned pair-force network (`learn.forcenet`) on whole states
+read from the dataset: FEATS is either a feature directory (its train / val split, with
+`--dataset`) or the dataset itself (the dataset config's split); `--dagger N` then runs the
+force network's own DAgger rounds (`rollout.forcenet_dagger`).
 """
 
 from __future__ import annotations
@@ -15,15 +19,30 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from learn.forcenet import SCALES
     from learn.train import build_parser as train_parser
 
-    ap = train_parser(extra_kinds=("spring",))
+    ap = train_parser(extra_kinds=("spring", "forcenet"))
     s = ap.add_argument_group("spring (the conservative learned spring law; needs --dataset)")
     s.add_argument("--spring-blind", action="store_true",
                    help="one force curve per spring offset for every cloth (do not scale the "
                         "basis by each scene's stiffness/mass)")
     s.add_argument("--spring-frame-stride", type=int, default=1,
                    help="use every K-th saved frame of each train scene (1)")
+    f = ap.add_argument_group(
+        "forcenet (learned pair forces; also takes the mlp group's --hidden, --depth, "
+        "--activation, --lr, --weight-decay, --batch-size (states), --epochs, --schedule, "
+        "--backend, and --noise; FEATS may be the dataset itself)")
+    f.add_argument("--fn-scale", choices=SCALES, default=None,
+                   help="elastic output head: 'power' (a learned power law of the material "
+                        "inputs, default) or 'none' (the MLP alone)")
+    f.add_argument("--fn-lbfgs", type=int, default=None, metavar="N",
+                   help="full-batch L-BFGS iterations after the Adam epochs (0)")
+    f.add_argument("--fn-frame-stride", type=int, default=1, metavar="K",
+                   help="train on every K-th stored frame of each scene (1)")
+    f.add_argument("--fn-body-material", choices=("yes", "no"), default=None,
+                   help="whether the network body also sees the material inputs (yes); "
+                        "with 'no' the material enters through the scale heads only")
     g = ap.add_argument_group("self-correction (DAgger; needs --dataset)")
     g.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="after training, run ROUNDS rounds of DAgger: roll the model out on "
@@ -60,12 +79,82 @@ def train_spring(args: argparse.Namespace, comm) -> None:
               f"{len(law.coef_)} coefficients -> {args.out}")
 
 
+_FN_FLAGS = {"fn_scale": "scale", "fn_lbfgs": "lbfgs", "fn_body_material": "material_body"}
+
+
+def forcenet_params(args: argparse.Namespace) -> dict:
+    """The forcenet hyper-parameters on the command line (the mlp group's plus --fn-*)."""
+    from learn.train import params_from_args
+
+    params = params_from_args(args)
+    for flag, name in _FN_FLAGS.items():
+        val = getattr(args, flag)
+        if val is not None:
+            params[name] = (val == "yes") if flag == "fn_body_material" else val
+    return params
+
+
+def forcenet_sources(args: argparse.Namespace):
+    """(dataset, train scenes, val scenes, splits record) for `--model forcenet`: FEATS is a
+    feature directory (its splits; `--dataset` is its source) or a dataset directory."""
+    from pathlib import Path
+
+    from factory.shards import Dataset
+    from learn.forcenet import config_splits
+
+    if (Path(args.feats) / "dataset.json").is_file():
+        if args.dataset and Path(args.dataset).resolve() != Path(args.feats).resolve():
+            raise ValueError(f"FEATS {args.feats} is a dataset; --dataset {args.dataset} "
+                             "names another one: give one of them")
+        ds = Dataset(args.feats)
+        splits = config_splits(ds)
+        return ds, splits["train"], splits["val"], splits
+    if not args.dataset:
+        raise ValueError(f"{args.feats} is not a dataset: --model forcenet needs the dataset "
+                         "(as FEATS, or --dataset DIR with a feature directory as FEATS)")
+    from learn.featfiles import FeatureData
+
+    ds = Dataset(args.dataset)
+    feats = FeatureData(args.feats)
+    scenes = feats.require_scenes(ds)
+    splits = feats.meta.get("splits") or {"train": scenes}
+    return ds, scenes, [int(i) for i in splits.get("val", [])], splits
+
+
+def train_forcenet(args: argparse.Namespace, comm) -> None:
+    """Fit a forcenet on the train split (states from the dataset's shards) and save it."""
+    from learn.forcenet import train_forcenet as fit
+
+    if args.fn_frame_stride < 1 or args.noise_copies < 1:
+        raise ValueError("--fn-frame-stride and --noise-copies must be >= 1")
+    if args.noise is not None and not (args.noise >= 0 and args.noise < 1e3):
+        raise ValueError(f"--noise {args.noise}: a fraction of the spacing >= 0")
+    ds, scenes, val, splits = forcenet_sources(args)
+    fit(ds, args.out, comm, scenes, forcenet_params(args), val_scenes=val,
+        frame_stride=args.fn_frame_stride, noise=args.noise, noise_copies=args.noise_copies,
+        seed=args.seed, threads=args.threads, meta={"splits": splits})
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     if args.model == "spring" and args.dagger:
         ap.error("--dagger is for per-vertex models, not the spring law")
-    if (args.model == "spring" or args.dagger) and not args.dataset:
+    fn_given = [f for f in ("fn_scale", "fn_lbfgs", "fn_body_material")
+                if getattr(args, f) is not None] + (["fn_frame_stride"]
+                                                    if args.fn_frame_stride != 1 else [])
+    if fn_given and args.model != "forcenet":
+        ap.error(f"--{fn_given[0].replace('_', '-')} is a forcenet option, not for --model "
+                 f"{args.model}")
+    if args.model == "forcenet":
+        from learn.train import params_from_args
+
+        try:
+            params_from_args(args)
+        except SystemExit as exc:
+            ap.error(str(exc).removeprefix("swatch train: error: "))
+    if (args.model == "spring" or (args.dagger and args.model != "forcenet")) \
+            and not args.dataset:
         ap.error(f"{'--model spring' if args.model == 'spring' else '--dagger'} needs "
                  "--dataset DIR (the source dataset of FEATS)")
     from learn.train import run
@@ -76,6 +165,16 @@ def main(argv: list[str] | None = None) -> int:
     with abort_on_error(comm):
         if args.model == "spring":
             train_spring(args, comm)
+            return 0
+        if args.model == "forcenet":
+            train_forcenet(args, comm)
+            if args.dagger:
+                from rollout.forcenet_dagger import run_forcenet_dagger
+
+                run_forcenet_dagger(args.out, forcenet_sources(args)[0], args.dagger, comm,
+                                    scenes=args.dagger_scenes, steps=args.dagger_steps,
+                                    drift=args.dagger_drift, collect_every=args.dagger_every,
+                                    max_states=args.dagger_max_states, threads=args.threads)
             return 0
         run(args, comm)
         if args.dagger:
