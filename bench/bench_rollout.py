@@ -132,7 +132,7 @@ def _compiled_us(model, sd, steps: int, repeats: int) -> tuple[float, bool]:
 
 
 def bench_size(n: int, steps: int, repeats: int, fs_name: str, seed: int,
-               forcenets: list[tuple[int, int]] = (), activation: str = "silu") -> dict:
+               forcenets: list[tuple[int, int]] = (), activation: str = "relu") -> dict:
     from factory.scene import Scene
     from factory.shards import SceneData
     from factory.solver import Physics, simulate
@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--forcenet", nargs="*", default=["1x8", "1x16", "2x16"],
                     metavar="DxW", help="forcenet shapes, depth x width like the MLP's 3x128 "
                                         "(1x8 1x16 2x16)")
-    ap.add_argument("--activation", default="silu", help="forcenet activation (silu)")
+    ap.add_argument("--activation", default="relu", help="forcenet activation (relu)")
     ap.add_argument("--json", help="also write the results here")
     a = ap.parse_args(argv)
     try:

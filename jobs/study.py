@@ -10,7 +10,7 @@ for `--steps` (1000) steps and, for rows stable over all of them, for `--long` s
   sentinel vs virtual edges (MLP, study-k3b3 / study-sentinel), a_post vs a_pre (MLP),
   k-NN k=1 vs k=5, forest vs MLP, MLP with two boundary layers, MLP with noise injection,
   MLP after DAgger rounds, the conservative spring law (with and without material input),
-  and the physics itself as the reference.
+  forcenet (learned pair forces, `learn.forcenet`), and the physics itself as the reference.
 
 Prints a Markdown table plus per-row notes generated from each model's model.json (data rows,
 epochs, features, k, trees, horizon) and writes OUT/study.json (every per-scene record) and
@@ -178,6 +178,16 @@ def model_note(spec: str, res: dict) -> str:
                 f"{len(f.get('scenes', []))} scenes / {f.get('rows')} label rows, rms residual "
                 f"{f.get('rms_residual', float('nan')):.3g} of rms label "
                 f"{f.get('rms_label', float('nan')):.3g}")
+    if kind == "forcenet":
+        pr, tr = doc.get("params", {}), doc.get("training", {})
+        ex = doc.get("learned_exponents", {})
+        own = {"structural": "k_struct/m", "shear": "k_shear/m", "bending": "k_bend/m"}
+        return (f"forcenet {pr.get('depth')}x{pr.get('hidden')} {pr.get('activation')}, "
+                f"{doc.get('n_weights')} weights, {pr.get('epochs')} Adam epochs + least-"
+                f"squares rounds on {tr.get('states')} states; learned exponents of the "
+                "family's own k/m: " + ", ".join(f"{k} {ex[k][own[k]]:.3f}" for k in own
+                                               if k in ex)
+                + f"; final train loss {tr['history'][-1]:.3g}" if tr.get("history") else "")
     fs = doc.get("feature_set", {})
     tr = doc.get("training", {})
     pr = doc.get("params", {})
@@ -283,6 +293,18 @@ def make_rows(args, out: Path, ds) -> list[Row]:
             return d
         return build
 
+    def forcenet(hidden: int, depth: int):
+        def build():
+            from learn.forcenet import train_forcenet
+
+            d = out / f"model-forcenet-{depth}x{hidden}"
+            if not (d / "model.json").is_file():
+                train_forcenet(ds["train"], d, None, list(ds["train"].scene_indices),
+                               {"hidden": hidden, "depth": depth}, val_scenes=[],
+                               frame_stride=args.forcenet_stride, log=lambda *a: None)
+            return d
+        return build
+
     kh = args.knn_steps or args.steps
     return [
         Row(BASE_ROW, base),
@@ -310,6 +332,8 @@ def make_rows(args, out: Path, ds) -> list[Row]:
             after="MLP, stencil-k5b1 (+material, own v)"),
         Row("spring law per offset (conservative, material-scaled)", spring(True), needs=()),
         Row("spring law per offset (conservative, material-blind)", spring(False), needs=()),
+        Row(f"forcenet {args.forcenet_depth}x{args.forcenet_hidden} (learned pair forces)",
+            forcenet(args.forcenet_hidden, args.forcenet_depth), needs=()),
         Row("physics (reference)", lambda: "physics", needs=()),
     ]
 
@@ -386,6 +410,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--forest-long", type=int, default=20000,
                    help="long horizon of the forest row (20000; ~7 ms per step)")
     p.add_argument("--dagger-rounds", type=int, default=2)
+    p.add_argument("--forcenet-hidden", type=int, default=16, help="forcenet width (16)")
+    p.add_argument("--forcenet-depth", type=int, default=1, help="forcenet depth (1)")
+    p.add_argument("--forcenet-stride", type=int, default=2,
+                   help="forcenet trains on every n-th stored frame (2)")
     p.add_argument("--jobs", type=int, default=1,
                    help="rows evaluated in parallel processes, one thread each (1)")
     p.add_argument("--only", nargs="*", help="run only these rows (by name)")

@@ -7,48 +7,60 @@ structure that makes the physics stable and learns the force law inside it. For 
 pair (i, j) of a stencil offset of family k (structural, shear, bending: the offsets of
 `factory.cloth.STENCILS`), d = x_j - x_i, l = |d|, u = d / l:
 
-    e = l / L - 1                       stretch (L: the pair's rest length)
-    s = (v_j - v_i) . u                 stretch rate, m/s
-    z = standardised log material       spacing, mass, k_struct/m, k_shear/m, k_bend/m,
-                                        spring_damping/m, damping (the features' material)
-    f = exp(a_k . z + b_k) net_k(e, z)  +  exp(c_k . z + d_k) s        (m/s^2)
-    a_i += f u,   a_j -= f u            (momentum conserved by construction)
+    e = l / L - 1                        stretch (L: the pair's rest length)
+    s = (v_j - v_i) . u                  stretch rate, m/s
+    z = whitened log material            spacing, mass, k_struct/m, k_shear/m, k_bend/m,
+                                         spring_damping/m, damping (the features' material)
+    f = Y exp(a_k . z + b_k) (net_k(e) - net_k(0))  +  exp(c_k . z + d_k) s      (m/s^2)
+    a_i += f u,   a_j -= f u             (momentum conserved by construction)
     a_pre = sum of pair terms + (drag / m)(w(t) - v) + g
 
-Why this form:
+(Y: the training labels' RMS, a constant unit.) Why this form:
 - central and equal-and-opposite: linear and angular momentum are conserved whatever the
   weights (tested to round-off in a rollout without external forces);
 - the elastic term depends on the pair's length only (and constants of the scene), so it is
   minus the gradient of the pair energy U(l) = int f dl: the network IS a learned potential,
   conservative by construction, without an autograd pass at inference (a network of U with
-  force -dU/dl is the same function class with one more differentiation);
+  force -dU/dl is the same function class with one more differentiation, at twice the cost);
+- the rest layout is stress-free: the elastic term vanishes at e = 0 (`rest_free`, the
+  meaning of a rest length). A constant offset in a pair law is a uniform pre-tension that
+  cancels at every interior vertex and shows only at the border, the direction in which
+  gradient descent crawled;
 - the dissipative term is a learned non-negative coefficient (an exponential) times the
-  stretch rate: it can only remove energy (passive), never feed the instability the
-  per-vertex models show;
+  stretch rate: it can only remove energy (passive);
 - invariant inputs (stretch, stretch rate): the law is the same for horizontal, vertical and
   tilted cloths, and both ends of a pair see the same inputs.
 
-What is learned and what is given: the network sees the material only as inputs (never
-multiplied into a basis, never told that the force is proportional to the stretch or to
-k/m). `scale="power"` (default) lets it form products of powers of its material inputs, a
-learned power law exp(a . z + b) whose exponents start at zero; on Hookean data it has to
-find exponent 1 on its family's k/m and on the spacing (recorded in model.json as
-`learned_exponents`). `scale="none"` removes that head (a constant output scale): the law's
-dependence on k/m, over three decades in `jobs/train.toml`, must then come from the MLP
-alone. Gravity is exact and the wind is the solver's own per-vertex drag formula, applied
-outside the pair sum: only the pair term carries the claim of being learned.
+What is learned and what is given: the network sees the material only as inputs, never
+multiplied into a basis and never told that the force is proportional to the stretch or to
+k/m. The material enters through two learned power laws per family (exp of a linear function
+of the log material: it can form any product of powers of its inputs, exponents starting at
+zero) and, with `material_body=True`, also as inputs of the MLP. On `jobs/train.toml` the
+fitted exponents are Hooke's: 1.000 on the structural k/m and 1.001 on the spacing, 0.000 on
+the others (model.json, `learned_exponents`). `scale="none"` drops the elastic power law (a
+constant output scale). Gravity is exact and the wind is the solver's own per-vertex drag
+formula, applied outside the pair sum: only the pair term carries the claim of being learned.
 
 Training: the pair forces are never observed, only their per-vertex sums: the loss is the
-mean squared error of `a_pre - g - wind` (the shards' labels) over every vertex of the
-training states, standardised by the labels' RMS. Whole states are read from the dataset
-shards (as the spring law reads them), since the pairs and their rest lengths come from the
-grid, not from per-vertex feature rows. Data-parallel exactly like `learn.mlp`: one global
-permutation of the training states per epoch, global batches that are the same states for
-any rank count, gradients summed with mpi4py's Allreduce (or gloo) and divided by the global
-batch's vertex count, checkpoints every epoch (atomic; a rerun resumes). float64 throughout:
-the networks are tiny and the compiled inference is float64 like the solver.
-`--noise SIGMA` adds copies of the training states with positions perturbed by SIGMA x the
-spacing and labels recomputed by the physics (`Physics.accel_pre`); DAgger rounds
+squared error of `a_pre - g - wind` (the shards' labels) over every vertex of the training
+states, each scene's states weighted by 1 / (its labels' mean square + g^2)
+(`SceneStates.weight`). Whole states are read from the dataset shards (as the spring law
+reads them), since the pairs and their rest lengths come from the grid, not from per-vertex
+feature rows. Three stages, all data-parallel with sums over ranks:
+1. Adam epochs exactly like `learn.mlp`: one global permutation of the training states per
+   epoch, global batches that are the same states for any rank count, gradients summed with
+   mpi4py's Allreduce (or gloo) and divided by the global batch's vertex count; checkpoints
+   every epoch (atomic; a rerun resumes);
+2. alternating least squares (`calibrate` rounds): the heads' power laws re-fitted from
+   each scene's exact multipliers (`_calibrate_heads`), then every output layer solved
+   exactly (`_solve_output`, the per-vertex sums are linear in it). Adam alone stalled at
+   0.6 of the weighted label variance on 60 realistic scenes; three rounds brought it to
+   1.5e-5 (pair law within 0.13% / 1.1% / 7.5% for the three families); the error falls by
+   about 0.6x a round (bending, the weakest-determined family: 14% -> 3.7% in six more);
+3. optionally full-batch L-BFGS (`lbfgs` iterations) and a last output solve.
+float64 throughout: the networks are tiny and the compiled inference is float64 like the
+solver. `--noise SIGMA` adds copies of the training states with positions perturbed by SIGMA
+x the spacing and labels recomputed by the physics (`Physics.accel_pre`); DAgger rounds
 (`rollout.forcenet_dagger`) add states the model visits in its own rollouts.
 
 Inference is compiled (`learn.forcenet_kernel`): `kernel_args(scene)` copies the weights out
@@ -84,8 +96,6 @@ MATERIAL_NAMES = ("spacing", "mass", "k_struct/m", "k_shear/m", "k_bend/m",
 _FLOORS = np.array([0.0, 0.0, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
 N_MATERIAL = len(MATERIAL_NAMES)
 SCALES = ("power", "none")
-#: rounds of head calibration + output solve after the Adam epochs (`ForceNet.fit`)
-CALIBRATION_ROUNDS = 3
 #: (9.81 m/s^2)^2: the floor of the per-scene loss normalisation (`SceneStates.weight`)
 G_SQUARED = 9.81 ** 2
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -264,11 +274,12 @@ class ForceNet:
     target = "a_pre"
     k_steps = 1
 
-    def __init__(self, hidden: int = 16, depth: int = 1, activation: str = "silu",
-                 scale: str = "power", lr: float = 1e-2, weight_decay: float = 0.0,
-                 batch_size: int = 4, epochs: int = 10, schedule: str = "cosine",
-                 lbfgs: int = 0, solve_output: bool = True, material_body: bool = False,
-                 rest_free: bool = True, seed: int = 0, backend: str = "mpi"):
+    def __init__(self, hidden: int = 16, depth: int = 1, activation: str = "relu",
+                 scale: str = "power", lr: float = 1e-3, weight_decay: float = 0.0,
+                 batch_size: int = 4, epochs: int = 2, schedule: str = "cosine",
+                 calibrate: int = 12, lbfgs: int = 0, solve_output: bool = True,
+                 material_body: bool = False, rest_free: bool = True, seed: int = 0,
+                 backend: str = "mpi"):
         self.hidden = hidden
         self.depth = depth
         self.activation = activation
@@ -278,6 +289,7 @@ class ForceNet:
         self.batch_size = batch_size
         self.epochs = epochs
         self.schedule = schedule
+        self.calibrate = calibrate
         self.lbfgs = lbfgs
         self.material_body = material_body
         self.rest_free = rest_free
@@ -287,8 +299,8 @@ class ForceNet:
 
     name = "forcenet"
     PARAMS = ("hidden", "depth", "activation", "scale", "lr", "weight_decay", "batch_size",
-              "epochs", "schedule", "lbfgs", "solve_output", "material_body", "rest_free",
-              "seed", "backend")
+              "epochs", "schedule", "calibrate", "lbfgs", "solve_output", "material_body",
+              "rest_free", "seed", "backend")
 
     def get_params(self) -> dict:
         return {k: getattr(self, k) for k in self.PARAMS}
@@ -301,8 +313,9 @@ class ForceNet:
             raise ValueError(f"forcenet scale must be one of {SCALES}, got {self.scale!r}")
         if self.schedule not in ("cosine", "constant"):
             raise ValueError(f"schedule must be 'cosine' or 'constant', got {self.schedule!r}")
-        if int(self.lbfgs) < 0:
-            raise ValueError(f"forcenet lbfgs iterations must be >= 0, got {self.lbfgs!r}")
+        for name in ("lbfgs", "calibrate"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"forcenet {name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("hidden", "depth", "batch_size", "epochs"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"forcenet {name} must be >= 1, got {getattr(self, name)!r}")
@@ -315,6 +328,30 @@ class ForceNet:
         return nn.ModuleList(PairNet(int(self.hidden), int(self.depth), self.activation,
                                      self.scale, y_rms, bool(self.material_body))
                              for _ in range(N_FAMILIES)).double()
+
+    def _init_first_layers(self, nets: nn.ModuleList) -> None:
+        """Data-dependent start of the first layer, as for spline networks: units come in
+        pairs facing up and down the stretch axis from one knot, pair m of W / 2 at the
+        (m + 1/2) / (W / 2) quantile of the family's training stretches. A pair's difference
+        is linear over the whole axis and the knots spread the rest where the data are. With
+        random kinks a ReLU layer of 8 rarely had a combination linear over the data, and
+        the least squares rounds could not make up for it (structural law 1.0% off)."""
+        q_all = self.stats_.get("e_quantiles")
+        if q_all is None:
+            return
+        W = int(self.hidden)
+        with torch.no_grad():
+            for k, net in enumerate(nets):
+                q = np.asarray(q_all[k])
+                pairs = max(W // 2, 1)
+                knots = np.interp((np.arange(W) // 2 + 0.5) / pairs,
+                                  (np.arange(q.size) + 0.5) / q.size, q)
+                e_hat = (knots - self.stats_["e_mean"][k]) / self.stats_["e_std"][k]
+                sign = np.where(np.arange(W) % 2 == 0, 1.0, -1.0)
+                first = _linears(net.body)[0]
+                first.weight.zero_()
+                first.weight[:, 0] = torch.from_numpy(sign)
+                first.bias.copy_(torch.from_numpy(-sign * e_hat))
 
     # ------------------------------------------------------------------ torch forward
     def _stats_tensors(self):
@@ -408,6 +445,7 @@ class ForceNet:
     def fit(self, blocks: list[SceneStates], comm=None, *,
             checkpoint_dir: str | Path | None = None, threads: int | None = 1,
             on_epoch: Callable[[int, float], None] | None = None,
+            on_round: Callable[[int, float], None] | None = None,
             init_from: ForceNet | None = None) -> ForceNet:
         """Train on this rank's blocks of states (`load_states`); collective over `comm`.
 
@@ -439,6 +477,8 @@ class ForceNet:
         nets = self._new_nets()
         if init_from is not None:
             nets.load_state_dict(init_from.nets_.state_dict())
+        else:
+            self._init_first_layers(nets)
         params = list(nets.parameters())
         for p in params:
             p.grad = torch.zeros_like(p)
@@ -495,9 +535,12 @@ class ForceNet:
             if not (state is not None and state.get("lbfgs_done")) and (
                     int(self.lbfgs) > 0 or self.solve_output):
                 if self.solve_output:
-                    for _ in range(CALIBRATION_ROUNDS):
+                    loss = self._solve_output(nets, blocks, reducer)
+                    for r in range(int(self.calibrate)):
+                        if on_round is not None:
+                            on_round(r, loss)
                         self._calibrate_heads(nets, blocks, reducer)
-                        self._solve_output(nets, blocks, reducer)
+                        loss = self._solve_output(nets, blocks, reducer)
                 if int(self.lbfgs) > 0:
                     self._lbfgs(nets, blocks, reducer)
                     if self.solve_output:
@@ -642,29 +685,32 @@ class ForceNet:
         return torch.stack(cols, 1)
 
     def _solve_output(self, nets: nn.ModuleList, blocks: list[SceneStates], reducer
-                      ) -> None:
+                      ) -> float:
         """Set every family's output layer to its exact weighted least-squares optimum for
         the current hidden layers and heads (variable projection). The per-vertex sums are
         linear in the output weights: each weight's column is the acceleration field of
         its unit's pair forces; the normal equations are summed over states and ranks and
         solved once (as the spring law and ridge are). This is where Adam is slowest: the
-        small shear and bending terms of the sums."""
+        small shear and bending terms of the sums. Returns the training loss after it."""
         W = int(self.hidden)
         bias = 0 if self.rest_free else 1
         n = N_FAMILIES * (W + bias)
         G = torch.zeros((n, n), dtype=torch.float64)
         h = torch.zeros(n, dtype=torch.float64)
+        yy = torch.zeros(2, dtype=torch.float64)   # weighted target square sum, vertices
         with torch.no_grad():
             for blk in blocks:
                 for a in range(0, blk.n, int(self.batch_size)):
                     idx = np.arange(a, min(a + int(self.batch_size), blk.n))
                     cols, rest = self._output_columns(nets, [(blk, idx)])
-                    Y = torch.from_numpy(blk.y[idx].reshape(-1))
+                    T = torch.from_numpy(blk.y[idx].reshape(-1)) - rest
                     w = blk.weight / 3.0
                     G += w * cols.T @ cols
-                    h += w * cols.T @ (Y - rest)
-            flat = reducer.sum_(torch.cat([G.reshape(-1), h]))
-            G, h = flat[:n * n].reshape(n, n), flat[n * n:]
+                    h += w * cols.T @ T
+                    yy += torch.tensor([w * float(T @ T), T.numel() / 3.0],
+                                       dtype=torch.float64)
+            flat = reducer.sum_(torch.cat([G.reshape(-1), h, yy]))
+            G, h, yy = flat[:n * n].reshape(n, n), flat[n * n:n * n + n], flat[n * n + n:]
             d = torch.sqrt(torch.clamp(torch.diagonal(G), min=1e-300))
             sol = torch.linalg.solve(G / torch.outer(d, d)
                                      + 1e-12 * torch.eye(n, dtype=torch.float64), h / d) / d
@@ -673,6 +719,8 @@ class ForceNet:
                 out.weight.copy_(sol[k * (W + bias):k * (W + bias) + W][None])
                 if bias:
                     out.bias.fill_(float(sol[k * (W + bias) + W]))
+            sse = yy[0] - 2.0 * sol @ h + sol @ G @ sol
+        return float(max(float(sse), 0.0) / float(yy[1]))
 
     def _output_columns(self, nets: nn.ModuleList, batch) -> tuple[torch.Tensor, torch.Tensor]:
         """Design columns of the output layers `(3 N, families x (W [+1]))` for a batch and
@@ -852,6 +900,7 @@ def _normalisation(blocks: list[SceneStates], comm) -> dict:
     from learn.scaling import allreduce_sum
 
     se = np.zeros((N_FAMILIES, 3))          # count, sum, sum of squares of e
+    he = np.zeros((N_FAMILIES, _E_BINS))    # histogram of e over [-1, 1] (integers: exact)
     sz = np.zeros(1 + N_MATERIAL + N_MATERIAL ** 2)   # count, sum, sum of outer products
     sy = np.zeros(2)                        # count, sum of squares of labels
     for blk in blocks:
@@ -860,16 +909,28 @@ def _normalisation(blocks: list[SceneStates], comm) -> dict:
             d = blk.x[:, pairs.j[k]] - blk.x[:, pairs.i[k]]
             e = np.linalg.norm(d, axis=2) / pairs.rest[k] - 1.0
             se[k] += [e.size, e.sum(), (e * e).sum()]
+            he[k] += np.bincount(np.clip(((e.ravel() + 1.0) * (_E_BINS / 2)).astype(np.int64),
+                                         0, _E_BINS - 1), minlength=_E_BINS)
         z = material_inputs(blk.scene)
         sz += blk.n * np.concatenate([[1.0], z, np.outer(z, z).ravel()])
         sy += [blk.y.size, (blk.y * blk.y).sum()]
-    se, sz, sy = allreduce_sum(comm, se, sz, sy)
+    se, he, sz, sy = allreduce_sum(comm, se, he, sz, sy)
     e_mean = se[:, 1] / se[:, 0]
     e_std = np.sqrt(np.maximum(se[:, 2] / se[:, 0] - e_mean ** 2, 1e-24))
     z_mean = sz[1:1 + N_MATERIAL] / sz[0]
     cov = sz[1 + N_MATERIAL:].reshape(N_MATERIAL, N_MATERIAL) / sz[0] - np.outer(z_mean, z_mean)
+    cdf = np.cumsum(he, axis=1) / np.maximum(he.sum(axis=1, keepdims=True), 1.0)
+    edges = -1.0 + (np.arange(_E_BINS) + 1.0) * (2.0 / _E_BINS)
+    probs = (np.arange(_E_QUANTILES) + 0.5) / _E_QUANTILES
+    quant = [np.interp(probs, cdf[k], edges).tolist() for k in range(N_FAMILIES)]
     return {"e_mean": e_mean.tolist(), "e_std": e_std.tolist(), "z_mean": z_mean.tolist(),
-            "z_whiten": whitening(cov).tolist(), "y_rms": float(math.sqrt(sy[1] / sy[0]))}
+            "z_whiten": whitening(cov).tolist(), "y_rms": float(math.sqrt(sy[1] / sy[0])),
+            "e_quantiles": quant}
+
+
+#: histogram bins of the stretch over [-1, 1] and the quantiles kept (`_init_first_layers`)
+_E_BINS = 8000
+_E_QUANTILES = 256
 
 
 def whitening(cov: np.ndarray, rel_tol: float = 1e-8) -> np.ndarray:
@@ -991,8 +1052,11 @@ def train_forcenet(dataset, out: str | Path | None, comm=None, scenes: list[int]
     t1 = time.perf_counter()
     est.fit(blocks, comm, checkpoint_dir=None if out is None else Path(out) / "checkpoint",
             threads=threads, init_from=init_from,
-            on_epoch=lambda e, mse: say(f"  epoch {e + 1}: train mse (standardised) "
-                                        f"{mse:.5g}"))
+            on_epoch=lambda e, mse: say(f"  epoch {e + 1}: train mse (weighted) {mse:.5g}"
+                                        if e < est.epochs else f"  final: train mse "
+                                        f"(weighted) {mse:.5g}"),
+            on_round=lambda r, mse: say(f"  least squares round {r + 1}/{est.calibrate}: "
+                                        f"train mse (weighted) {mse:.5g}"))
     t_fit = time.perf_counter() - t1
     val_blocks = load_states(dataset, val_scenes or [], comm, frame_stride)
     metrics = {"val": accel_metrics(est, val_blocks, comm),

@@ -73,6 +73,15 @@ def forward_rows(E, n, w1, b1, wh, bh, wo, bo, act, H, out):
     """The network on the stretches E[:n] into out[:n]: first layer from the scalar input,
     `wh.shape[0]` hidden layers, a linear output. H `(2, width, >= n)` holds activations."""
     width = w1.shape[0]
+    if wh.shape[0] == 0 and act == 0:  # one ReLU layer: fused, no activation buffer
+        for c in range(n):
+            out[c] = bo
+        for k in range(width):
+            wk, bk, ok = w1[k], b1[k], wo[k]
+            for c in range(n):
+                z = wk * E[c] + bk
+                out[c] += ok * (z if z > 0.0 else 0.0)
+        return
     for k in range(width):
         hk = H[0, k]
         wk, bk = w1[k], b1[k]

@@ -37,8 +37,10 @@ FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
 #: kind -> (estimator class, weights file name)
 KINDS = {"linear": (RidgeRegressor, "weights.npz"), "knn": (KNNRegressor, "model.skops"),
-         "forest": (ForestRegressor, "model.skops"), "mlp": (MLPRegressor, "weights.pt"),
-         "forcenet": (ForceNet, "weights.pt")}
+         "forest": (ForestRegressor, "model.skops"), "mlp": (MLPRegressor, "weights.pt")}
+#: every kind a model directory may hold: the per-vertex estimators (fit on feature rows)
+#: and forcenet (fit on whole states, `learn.forcenet`)
+ALL_KINDS = {**KINDS, "forcenet": (ForceNet, "weights.pt")}
 #: The only non-default skops types a model file may contain (skops trusts plain sklearn
 #: estimators and numpy/builtin containers itself). Anything else is refused by name.
 SKOPS_TRUSTED = (
@@ -104,13 +106,13 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
     """
     path = Path(path)
     kind = getattr(estimator, "kind", None)
-    if kind not in KINDS:
+    if kind not in ALL_KINDS:
         raise ModelError(f"not a swatch estimator: {type(estimator).__name__}")
     if not hasattr(estimator, "n_features_in_"):
         raise ModelError(f"the {kind} estimator is not fitted")
     path.mkdir(parents=True, exist_ok=True)
     data = _weights_bytes(estimator)
-    wname = KINDS[kind][1]
+    wname = ALL_KINDS[kind][1]
     doc = dict(meta or {})
     fs = doc.get("feature_set")
     if fs is not None and not isinstance(fs, dict):
@@ -124,7 +126,7 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
     write_bytes_atomic(path / wname, data)
     write_bytes_atomic(path / MODEL_JSON, (json.dumps(doc, indent=1, sort_keys=True, default=_json)
                                       + "\n").encode())
-    for other in {w for _, w in KINDS.values()} - {wname}:  # a previous model of another kind
+    for other in {w for _, w in ALL_KINDS.values()} - {wname}:  # a previous model of another kind
         (path / other).unlink(missing_ok=True)
     return doc
 
@@ -225,7 +227,7 @@ def _read_weights(file: Path, expect: dict) -> bytes:
 
 
 def _decode(kind: str, params: dict, data: bytes, meta: dict, file: Path):
-    cls = KINDS[kind][0]
+    cls = ALL_KINDS[kind][0]
     if kind == "linear":
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             odd = [n for n in z.namelist() if not n.endswith(".npy")]
@@ -291,7 +293,7 @@ def read_meta(path: str | Path) -> dict:
     if meta["format_version"] != FORMAT_VERSION:
         raise ModelError(f"{mj}: format_version {meta['format_version']!r}; this swatch reads "
                          f"{FORMAT_VERSION}")
-    if meta["kind"] not in KINDS:
+    if meta["kind"] not in ALL_KINDS:
         raise ModelError(f"{mj}: unknown model kind {meta['kind']!r}")
     return meta
 
@@ -302,10 +304,10 @@ def load_model(path: str | Path, feature_set=None) -> LoadedModel:
     meta = read_meta(path)
     if feature_set is not None:
         check_feature_set(meta, feature_set, path)
-    wname = meta["weights"].get("file", KINDS[meta["kind"]][1])
-    if wname != KINDS[meta["kind"]][1]:
+    wname = meta["weights"].get("file", ALL_KINDS[meta["kind"]][1])
+    if wname != ALL_KINDS[meta["kind"]][1]:
         raise ModelError(f"{path / MODEL_JSON}: weights file {wname!r} is not the "
-                         f"{meta['kind']} format {KINDS[meta['kind']][1]!r}")
+                         f"{meta['kind']} format {ALL_KINDS[meta['kind']][1]!r}")
     file = path / wname
     data = _read_weights(file, meta["weights"])
     try:

@@ -92,6 +92,7 @@ def _law_stencil(X, V, S, dr, dc, L, K, D, c1, c2, c3):
     x0, x1, x2 = X[0], X[1], X[2]
     v0, v1, v2 = V[0], V[1], V[2]
     s0, s1, s2 = S[0], S[1], S[2]
+    k1, k2, k3 = K * c1, K * c2, K * c3
     for r in range(R - dr):
         r2 = r + dr
         for c in range(n):
@@ -105,7 +106,7 @@ def _law_stencil(X, V, S, dr, dc, L, K, D, c1, c2, c3):
             e = l / L - 1.0
             dvd = ((v0[r2, cb] - v0[r, ca]) * dx + (v1[r2, cb] - v1[r, ca]) * dy
                    + (v2[r2, cb] - v2[r, ca]) * dz)
-            f = (K * e * (c1 + e * (c2 + e * c3)) + D * dvd * inv) * inv
+            f = (e * (k1 + e * (k2 + e * k3)) + D * dvd * inv) * inv
             s0[r, c] = f * dx
             s1[r, c] = f * dy
             s2[r, c] = f * dz

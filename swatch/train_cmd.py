@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--fn-scale", choices=SCALES, default=None,
                    help="elastic output head: 'power' (a learned power law of the material "
                         "inputs, default) or 'none' (the MLP alone)")
+    f.add_argument("--fn-calibrate", type=int, default=None, metavar="N",
+                   help="rounds of least squares (heads' power laws, output layers) after "
+                        "the Adam epochs (12)")
     f.add_argument("--fn-lbfgs", type=int, default=None, metavar="N",
                    help="full-batch L-BFGS iterations after the Adam epochs (0)")
     f.add_argument("--fn-frame-stride", type=int, default=1, metavar="K",
@@ -79,7 +82,8 @@ def train_spring(args: argparse.Namespace, comm) -> None:
               f"{len(law.coef_)} coefficients -> {args.out}")
 
 
-_FN_FLAGS = {"fn_scale": "scale", "fn_lbfgs": "lbfgs", "fn_body_material": "material_body"}
+_FN_FLAGS = {"fn_scale": "scale", "fn_calibrate": "calibrate", "fn_lbfgs": "lbfgs",
+             "fn_body_material": "material_body"}
 
 
 def forcenet_params(args: argparse.Namespace) -> dict:
@@ -140,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.model == "spring" and args.dagger:
         ap.error("--dagger is for per-vertex models, not the spring law")
-    fn_given = [f for f in ("fn_scale", "fn_lbfgs", "fn_body_material")
+    fn_given = [f for f in _FN_FLAGS
                 if getattr(args, f) is not None] + (["fn_frame_stride"]
                                                     if args.fn_frame_stride != 1 else [])
     if fn_given and args.model != "forcenet":

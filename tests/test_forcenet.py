@@ -168,7 +168,7 @@ def test_trained_on_clean_hookean_data_it_reproduces_the_pair_law_within_1pct():
                 assert err <= 0.01, (fnm.cloth.FAMILIES[k], sc.index, s, err)
 
 
-HOOKE_PARAMS = {"hidden": 8, "depth": 1, "epochs": 4}
+HOOKE_PARAMS = {"hidden": 8, "depth": 1}
 
 
 # ------------------------------------------------------------------ store and rollout
@@ -277,3 +277,65 @@ def test_states_blocks_carry_spring_labels():
     del law
     full = st.y + fnm.external_accel(sc, st.v, st.t)
     np.testing.assert_allclose(full, sd.a_pre, rtol=0, atol=1e-4 * np.abs(sd.a_pre).max())
+
+
+# ------------------------------------------------------------------ the command line
+def test_cli_trains_on_two_ranks_with_dagger_and_rolls_out(tmp_path):
+    """`swatch train DATASET --model forcenet` on 2 ranks (data-parallel), one DAgger round,
+    then `swatch rollout` of the model directory: metrics with stable steps and a cost."""
+    from mpirun import run_swatch
+
+    ds = write_dummy_dataset(tmp_path / "ds", hookean_scenes(3, 100), scenes_per_shard=2)
+    out = tmp_path / "fn"
+    proc = run_swatch(2, "train", str(ds.path), "--model", "forcenet", "--out", str(out),
+                      "--hidden", "4", "--depth", "1", "--epochs", "2", "--fn-calibrate", "2",
+                      "--dagger", "1", "--dagger-steps", "60", "--dagger-every", "20",
+                      timeout=400)
+    assert "dagger final" in proc.stdout
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["kind"] == "forcenet" and meta["training"]["ranks"] == 2
+    assert meta["params"]["calibrate"] == 2 and len(meta["dagger"]["rounds"]) == 1
+    assert set(meta["splits"]) >= {"train", "val", "test"}
+    run_swatch(0, "rollout", str(out), "--dataset", str(ds.path), "--scene", "0", "--steps",
+               "50", "--out", str(tmp_path / "ro"), "--no-vtk", timeout=200)
+    rec = json.loads((tmp_path / "ro" / "metrics.json").read_text())
+    assert rec["scenes"][0]["model"]["kind"] == "forcenet"
+    assert rec["scenes"][0]["cost"] > 0
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--model", "forcenet", "--fn-scale", "cube"], "invalid choice"),
+    (["--model", "mlp", "--fn-calibrate", "2"], "is a forcenet option"),
+    (["--model", "forcenet", "--fn-frame-stride", "0"], "must be >= 1"),
+])
+def test_bad_forcenet_options_get_one_line(tmp_path, args, msg):
+    from mpirun import run_swatch
+
+    ds = write_dummy_dataset(tmp_path / "ds", hookean_scenes(1, 20), scenes_per_shard=1)
+    proc = run_swatch(0, "train", str(ds.path), "--out", str(tmp_path / "m"), *args,
+                      check=False, timeout=120)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert msg in proc.stderr and not (tmp_path / "m" / "model.json").exists()
+
+
+def test_a_feature_directory_needs_its_dataset(tmp_path):
+    from mpirun import run_swatch
+
+    (tmp_path / "notdata").mkdir()
+    proc = run_swatch(0, "train", str(tmp_path / "notdata"), "--model", "forcenet", "--out",
+                      str(tmp_path / "m"), check=False, timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "is not a dataset" in proc.stderr
+
+
+def test_forcenet_follows_estimator_conventions():
+    """`__init__` stores hyper-parameters only, `fit` returns self, learned state ends in
+    `_`, the communicator is an argument, never stored."""
+    blocks = [states_from_frames(_sd(s)) for s in hookean_scenes(2, 40)]
+    est = ForceNet(hidden=4, epochs=1, calibrate=1)
+    before = dict(vars(est))
+    assert set(before) == set(est.get_params())
+    assert est.fit(blocks) is est
+    learned = set(vars(est)) - set(before)
+    assert learned and all(k.endswith("_") for k in learned), learned
+    assert not any("comm" in k for k in vars(est))
