@@ -9,8 +9,11 @@ Each (model, scene) is rolled out once from frame 0 to the horizon through
 (stable_steps, stop reason, rel_rmse at 1,000 / 10,000 / 100,000 steps when reached, cost,
 the compiled solver's cost on the scene and their ratio) is written atomically to
 `OUT/<name>/<dataset>-<scene>-<horizon>.json`; a rerun skips records already written.
-`--summary` prints a Markdown table of every record under OUT (per model, dataset and
-horizon) and writes `OUT/summary.json`. One process, one thread: run one at a time.
+`--cost` measures cost alone, robustly (best of `--repeats` short rollouts, each beside a
+compiled-solver run: the rollout records' single-shot costs wander with the machine's load,
+the physics through the compiled loop showed up to 2x). `--summary` prints Markdown tables
+of every record under OUT (per model, dataset and horizon; costs) and writes
+`OUT/summary.json`. One process, one thread: run one at a time.
 """
 
 from __future__ import annotations
@@ -84,6 +87,52 @@ def run(args) -> None:
                   f"({time.time() - t0:.0f} s)", flush=True)
 
 
+def run_cost(args) -> None:
+    """Cost only: per (model, scene), the best of `--repeats` rollouts of `--cost-steps` steps
+    (the engine's own `cost`), each next to a run of the compiled solver on the scene
+    (`metrics.physics_cost`, itself best of 3), so load on a shared machine hits both."""
+    from factory.shards import Dataset
+    from learn.forcenet import config_splits
+    from rollout.engine import rollout
+    from rollout.metrics import physics_cost
+    from rollout.models import load_rollout_model
+
+    ds = Dataset(args.dataset)
+    tag = args.tag or Path(args.dataset).name
+    scenes = args.scenes or config_splits(ds)[args.split]
+    if args.max_scenes:
+        scenes = scenes[:args.max_scenes]
+    for item in args.model:
+        name, _, spec = item.partition("=")
+        model = load_rollout_model(spec or name)
+        for i in scenes:
+            p = args.out / "cost" / name / f"{tag}-{i}.json"
+            if p.is_file():
+                continue
+            sd = ds.read_scene(i)
+            best_m, best_p = float("inf"), float("inf")
+            for _ in range(args.repeats):
+                r = rollout(model, sd, 0, args.cost_steps, every=0, keep_frames=False)
+                best_m = min(best_m, r.cost)
+                best_p = min(best_p, physics_cost(sd.scene, args.cost_steps))
+            sc = sd.scene
+            _write(p, {"model": name, "dataset": tag, "scene": int(i), "size": [sc.rows, sc.cols],
+                       "substeps": sc.substeps, "cost": best_m, "physics_cost": best_p,
+                       "ratio": best_m / best_p, "steps": args.cost_steps,
+                       "repeats": args.repeats})
+            print(f"cost {name} {tag}:{i} {sc.rows}x{sc.cols} x{sc.substeps}: "
+                  f"{best_m / best_p:.2f} x the compiled solver", flush=True)
+
+
+def cost_summary(out: Path) -> dict:
+    groups: dict[tuple, list[float]] = {}
+    for p in sorted((out / "cost").glob("*/*.json")):
+        r = json.loads(p.read_text())
+        groups.setdefault((r["model"], r["dataset"]), []).append(r["ratio"])
+    return {f"{m}|{d}": {"n": len(v), "median": float(np.median(v)), "max": float(max(v)),
+                         "min": float(min(v))} for (m, d), v in sorted(groups.items())}
+
+
 def _f(v) -> str:
     return "-" if v is None else f"{v:.3g}"
 
@@ -146,6 +195,11 @@ def main(argv=None) -> int:
     ap.add_argument("--max-scenes", type=int, default=0)
     ap.add_argument("--horizon", type=int, default=10000)
     ap.add_argument("--summary", action="store_true", help="print and write the summary")
+    ap.add_argument("--cost", action="store_true",
+                    help="measure cost only: best of --repeats rollouts of --cost-steps steps, "
+                         "each beside a compiled-solver run (OUT/cost/)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cost-steps", type=int, default=1000)
     a = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -154,11 +208,19 @@ def main(argv=None) -> int:
     if a.model:
         if not a.dataset:
             ap.error("--model needs --dataset")
-        run(a)
+        (run_cost if a.cost else run)(a)
     if a.summary:
         rows = summarise(a.out)
-        _write(a.out / "summary.json", rows)
+        costs = cost_summary(a.out)
+        _write(a.out / "summary.json", {"rollouts": rows, "cost": costs})
         print(table(rows))
+        if costs:
+            print("\n| model | dataset | scenes | cost / compiled solver: median | min | max |"
+                  "\n|---|---|---|---|---|---|")
+            for k, c in costs.items():
+                m, d = k.split("|")
+                print(f"| {m} | {d} | {c['n']} | {c['median']:.2f} | {c['min']:.2f} | "
+                      f"{c['max']:.2f} |")
     return 0
 
 

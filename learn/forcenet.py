@@ -810,7 +810,7 @@ class ForceNet:
                                    + net.damp_head.bias.detach().numpy()[0]))
         gvec = np.asarray(scene.gravity, dtype=np.float64)
         drag = scene.wind_drag / scene.mass if scene.wind != "off" else 0.0
-        B, H = buffers(scene.cols, Wd)
+        B, H = buffers(scene.rows, scene.cols, Wd, D, self.activation)
         return (float(scene.spacing), W1, B1, WH, BH, WO, BO, SEL, CD,
                 ACTIVATIONS[self.activation], gvec, float(drag), B, H)
 

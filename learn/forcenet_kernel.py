@@ -6,9 +6,9 @@ folds everything that is constant for one scene into them: the input normalisati
 stretch and the material inputs' contribution to the first layer become one weight and one
 bias per first-layer unit; the learned elastic scale and damping coefficient, functions of the
 material only, become two numbers per family. What remains per pair and substep is the
-network on its stretch. Pairs of one grid row are a batch: every layer is a loop over units
-around a contiguous loop over the row's pairs, which LLVM vectorises, as the solver's own
-stencil kernels do. float64 throughout, like the solver state; the same kernel serves the
+network on its stretch. The pairs of one stencil are a batch: every layer is a loop over units
+around a contiguous loop over the stencil's pairs, which LLVM vectorises, as the solver's
+own stencil kernels do. float64 throughout, like the solver state; the same kernel serves the
 Python predictor and the compiled rollout loop (`rollout.compiled`), so both paths agree bit
 for bit.
 
@@ -116,8 +116,10 @@ def forward_rows(E, n, w1, b1, wh, bh, wo, bo, act, H, out):
 def _pair_stencil(X, V, S, dr, dc, L, w1, b1, wh, bh, wo, bo, sel, cd, act, B, H):
     """Force on the first endpoint of every pair of one stencil into S[:, r, c - c0].
 
-    Three passes per row: geometry (stretch, stretch rate, 1 / l), the network, the forces.
-    Each touches few arrays, so LLVM vectorises it (its alias checks give up on many)."""
+    Three passes over the stencil's pairs as one flat batch: geometry (stretch, stretch
+    rate, 1 / l), the network, the forces. Each touches few arrays, so LLVM vectorises it
+    (its alias checks give up on many), and the batch is long even for a narrow cloth (per
+    row, a 45x8 cloth gave the network 7 pairs a loop)."""
     R, C = X.shape[1], X.shape[2]
     c0 = max(0, -dc)
     n = C - abs(dc)
@@ -127,6 +129,7 @@ def _pair_stencil(X, V, S, dr, dc, L, w1, b1, wh, bh, wo, bo, sel, cd, act, B, H
     be, bs, bi, g = B[0], B[1], B[2], B[3]
     for r in range(R - dr):
         r2 = r + dr
+        o = r * n
         for c in range(n):
             ca = c0 + c
             cb = ca + dc
@@ -135,15 +138,18 @@ def _pair_stencil(X, V, S, dr, dc, L, w1, b1, wh, bh, wo, bo, sel, cd, act, B, H
             dz = x2[r2, cb] - x2[r, ca]
             l = math.sqrt(dx * dx + dy * dy + dz * dz)
             inv = 1.0 / l
-            be[c] = l / L - 1.0
-            bi[c] = inv
-            bs[c] = ((v0[r2, cb] - v0[r, ca]) * dx + (v1[r2, cb] - v1[r, ca]) * dy
-                     + (v2[r2, cb] - v2[r, ca]) * dz) * inv
-        forward_rows(be, n, w1, b1, wh, bh, wo, bo, act, H, g)
+            be[o + c] = l / L - 1.0
+            bi[o + c] = inv
+            bs[o + c] = ((v0[r2, cb] - v0[r, ca]) * dx + (v1[r2, cb] - v1[r, ca]) * dy
+                         + (v2[r2, cb] - v2[r, ca]) * dz) * inv
+    forward_rows(be, (R - dr) * n, w1, b1, wh, bh, wo, bo, act, H, g)
+    for r in range(R - dr):
+        r2 = r + dr
+        o = r * n
         for c in range(n):
             ca = c0 + c
             cb = ca + dc
-            f = (sel * g[c] + cd * bs[c]) * bi[c]
+            f = (sel * g[o + c] + cd * bs[o + c]) * bi[o + c]
             s0[r, c] = f * (x0[r2, cb] - x0[r, ca])
             s1[r, c] = f * (x1[r2, cb] - x1[r, ca])
             s2[r, c] = f * (x2[r2, cb] - x2[r, ca])
@@ -166,6 +172,10 @@ def forcenet_accel(X, V, P, h, t, A, S, W1, B1, WH, BH, WO, BO, SEL, CD, act, gv
     _add_wind_gravity(A, V, 1.0, drag, wx, wy, wz, gvec[0], gvec[1], gvec[2])
 
 
-def buffers(cols: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row buffers of `forcenet_accel` for a cloth `cols` wide and a network `width` wide."""
-    return np.zeros((4, cols)), np.zeros((2, width, cols))
+def buffers(rows: int, cols: int, width: int, depth: int = 1, activation: str = "relu"
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Pair buffers of `forcenet_accel` for a rows x cols cloth and a network `width` wide
+    (the activation buffer only where the fused single ReLU layer does not serve)."""
+    fused = depth == 1 and activation == "relu"
+    return (np.zeros((4, rows * cols)),
+            np.zeros((2, width, 1 if fused else rows * cols)))

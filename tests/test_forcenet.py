@@ -110,6 +110,11 @@ def test_momentum_is_conserved_to_round_off_without_external_forces():
     from rollout.compiled import stepper_for
 
     est = random_forcenet(hidden=5, depth=2, activation="tanh")
+    with torch.no_grad():   # heads at their start: forces of the labels' scale, not e^(3 z)
+        for net in est.nets_:
+            for head in (net.scale_head, net.damp_head):
+                head.weight.zero_()
+                head.bias.zero_()
     sc = Scene(rows=8, cols=9, gravity=(0.0, 0.0, 0.0), pin="none", damping=0.0,
                spring_damping=0.0, strain_limit=0.0, wind="off", k_struct=1000.0,
                n_steps=600, save_every=10, perturbation=0.4, seed=2)
@@ -259,11 +264,19 @@ def test_two_ranks_train_the_same_network_as_one():
     par = ForceNet(**params).fit(mine, comm)
     ser = ForceNet(**params).fit(blocks) if comm.Get_rank() == 0 else None
     if comm.Get_rank() == 0:
+        for key, val in ser.stats_.items():   # sums in another order: round-off only
+            np.testing.assert_allclose(par.stats_[key], val, rtol=1e-9,
+                                       atol=1e-12 * np.abs(np.asarray(val)).max())
         for a, b in zip(par.nets_.parameters(), ser.nets_.parameters(), strict=True):
-            np.testing.assert_allclose(a.detach().numpy(), b.detach().numpy(), rtol=1e-9,
-                                       atol=1e-11)
-        for key, val in ser.stats_.items():
-            np.testing.assert_allclose(par.stats_[key], val, rtol=1e-12, atol=1e-14)
+            b = b.detach().numpy()   # components the data leave undetermined differ at
+            np.testing.assert_allclose(a.detach().numpy(), b, rtol=1e-6,    # round-off
+                                       atol=1e-6 * max(np.abs(b).max(), 1.0))
+        for blk in blocks:   # and the laws they give agree to round-off
+            for f in (0, blk.n - 1):
+                ref = ser.accel_torch(blk.x[f], blk.v[f], blk.t[f], blk.scene)
+                np.testing.assert_allclose(par.accel_torch(blk.x[f], blk.v[f], blk.t[f],
+                                                           blk.scene), ref, rtol=0,
+                                           atol=1e-8 * np.abs(ref).max())
 
 
 def test_states_blocks_carry_spring_labels():
@@ -308,24 +321,28 @@ def test_cli_trains_on_two_ranks_with_dagger_and_rolls_out(tmp_path):
     (["--model", "mlp", "--fn-calibrate", "2"], "is a forcenet option"),
     (["--model", "forcenet", "--fn-frame-stride", "0"], "must be >= 1"),
 ])
-def test_bad_forcenet_options_get_one_line(tmp_path, args, msg):
-    from mpirun import run_swatch
+def test_bad_forcenet_options_get_one_line(tmp_path, capsys, args, msg):
+    """Refused before any work, with one line (`swatch.cli.main`, in process)."""
+    from swatch.cli import main
 
     ds = write_dummy_dataset(tmp_path / "ds", hookean_scenes(1, 20), scenes_per_shard=1)
-    proc = run_swatch(0, "train", str(ds.path), "--out", str(tmp_path / "m"), *args,
-                      check=False, timeout=120)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    assert msg in proc.stderr and not (tmp_path / "m" / "model.json").exists()
+    try:
+        rc = main(["train", str(ds.path), "--out", str(tmp_path / "m"), *args])
+    except SystemExit as exc:   # argparse's usage error
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc != 0 and "Traceback" not in err and msg in err
+    assert not (tmp_path / "m" / "model.json").exists()
 
 
-def test_a_feature_directory_needs_its_dataset(tmp_path):
-    from mpirun import run_swatch
+def test_a_feature_directory_needs_its_dataset(tmp_path, capsys):
+    from swatch.cli import main
 
     (tmp_path / "notdata").mkdir()
-    proc = run_swatch(0, "train", str(tmp_path / "notdata"), "--model", "forcenet", "--out",
-                      str(tmp_path / "m"), check=False, timeout=120)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr
-    assert "is not a dataset" in proc.stderr
+    rc = main(["train", str(tmp_path / "notdata"), "--model", "forcenet", "--out",
+               str(tmp_path / "m")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "is not a dataset" in err and len(err.strip().splitlines()) == 1
 
 
 def test_forcenet_follows_estimator_conventions():
