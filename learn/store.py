@@ -4,7 +4,8 @@
                          checksum, metrics, training time / ranks, versions, weights sha256
     MODEL/weights.npz    linear: plain arrays, read with numpy allow_pickle=False
     MODEL/model.skops    knn / forest: skops document, loaded with an explicit allow-list
-    MODEL/weights.pt     mlp: a torch state_dict, read with torch.load(weights_only=True)
+    MODEL/weights.pt     mlp, forcenet: a torch state_dict, read with
+                         torch.load(weights_only=True)
 
 Pickle is never loaded. Before any parser sees a weights file it must be a complete zip archive
 (all three formats are zips) whose sha256 matches model.json: a pickle payload (protocol
@@ -40,29 +41,40 @@ from swatch.atomic import write_bytes_atomic
 
 FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
-#: kind -> weights file name
+#: kind -> weights file name (the per-vertex estimators, fit on feature rows)
 WEIGHTS = {"linear": "weights.npz", "knn": "model.skops", "forest": "model.skops",
            "mlp": "weights.pt"}
+#: every kind a model directory may hold: the per-vertex estimators and forcenet (fit on
+#: whole states, `learn.forcenet`)
+ALL_WEIGHTS = {**WEIGHTS, "forcenet": "weights.pt"}
 _CLASSES = {"linear": ("learn.linear", "RidgeRegressor"), "knn": ("learn.knn", "KNNRegressor"),
-            "forest": ("learn.forest", "ForestRegressor"), "mlp": ("learn.mlp", "MLPRegressor")}
+            "forest": ("learn.forest", "ForestRegressor"), "mlp": ("learn.mlp", "MLPRegressor"),
+            "forcenet": ("learn.forcenet", "ForceNet")}
 
 
 class _Kinds(Mapping):
     """kind -> (estimator class, weights file name); a class is imported when first asked
     for, so a linear model never pays for importing torch (2.6 s of CPU) or scikit-learn."""
 
+    def __init__(self, weights: dict[str, str]):
+        self._weights = weights
+
     def __getitem__(self, kind: str):
         mod, name = _CLASSES[kind]
-        return getattr(importlib.import_module(mod), name), WEIGHTS[kind]
+        return getattr(importlib.import_module(mod), name), self._weights[kind]
 
     def __iter__(self):
-        return iter(WEIGHTS)
+        return iter(self._weights)
 
     def __len__(self) -> int:
-        return len(WEIGHTS)
+        return len(self._weights)
+
+    def __contains__(self, kind) -> bool:
+        return kind in self._weights
 
 
-KINDS = _Kinds()
+KINDS = _Kinds(WEIGHTS)
+ALL_KINDS = _Kinds(ALL_WEIGHTS)
 #: The only non-default skops types a model file may contain (skops trusts plain sklearn
 #: estimators and numpy/builtin containers itself). Anything else is refused by name.
 SKOPS_TRUSTED = (
@@ -162,7 +174,7 @@ def _weights_bytes(est) -> bytes:
         import skops.io as sio
 
         return sio.dumps(est.to_state())
-    elif est.kind == "mlp":
+    elif est.kind in ("mlp", "forcenet"):
         import torch
 
         torch.save(est.to_state(), buf)
@@ -179,13 +191,13 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
     """
     path = Path(path)
     kind = getattr(estimator, "kind", None)
-    if kind not in KINDS:
+    if kind not in ALL_KINDS:
         raise ModelError(f"not a swatch estimator: {type(estimator).__name__}")
     if not hasattr(estimator, "n_features_in_"):
         raise ModelError(f"the {kind} estimator is not fitted")
     path.mkdir(parents=True, exist_ok=True)
     data = _weights_bytes(estimator)
-    wname = WEIGHTS[kind]
+    wname = ALL_WEIGHTS[kind]
     doc = dict(meta or {})
     fs = doc.get("feature_set")
     if fs is not None and not isinstance(fs, dict):
@@ -200,7 +212,7 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
     write_bytes_atomic(path / wname, data)
     write_bytes_atomic(path / MODEL_JSON, (json.dumps(doc, indent=1, sort_keys=True, default=_json)
                                       + "\n").encode())
-    for other in set(WEIGHTS.values()) - {wname}:  # a previous model of another kind
+    for other in set(ALL_WEIGHTS.values()) - {wname}:  # a previous model of another kind
         (path / other).unlink(missing_ok=True)
     return doc
 
@@ -301,7 +313,7 @@ def _read_weights(file: Path, expect: dict) -> bytes:
 
 
 def _decode(kind: str, params: dict, data: bytes, meta: dict, file: Path):
-    cls = KINDS[kind][0]
+    cls = ALL_KINDS[kind][0]
     if kind == "linear":
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             odd = [n for n in z.namelist() if not n.endswith(".npy")]
@@ -367,7 +379,7 @@ def read_meta(path: str | Path) -> dict:
     if meta["format_version"] != FORMAT_VERSION:
         raise ModelError(f"{mj}: format_version {meta['format_version']!r}; this swatch reads "
                          f"{FORMAT_VERSION}")
-    if meta["kind"] not in KINDS:
+    if meta["kind"] not in ALL_KINDS:
         raise ModelError(f"{mj}: unknown model kind {meta['kind']!r}")
     return meta
 
@@ -378,10 +390,10 @@ def load_model(path: str | Path, feature_set=None) -> LoadedModel:
     meta = read_meta(path)
     if feature_set is not None:
         check_feature_set(meta, feature_set, path)
-    wname = meta["weights"].get("file", WEIGHTS[meta["kind"]])
-    if wname != WEIGHTS[meta["kind"]]:
+    wname = meta["weights"].get("file", ALL_WEIGHTS[meta["kind"]])
+    if wname != ALL_WEIGHTS[meta["kind"]]:
         raise ModelError(f"{path / MODEL_JSON}: weights file {wname!r} is not the "
-                         f"{meta['kind']} format {WEIGHTS[meta['kind']]!r}")
+                         f"{meta['kind']} format {ALL_WEIGHTS[meta['kind']]!r}")
     file = path / wname
     if meta["kind"] in ("knn", "forest"):
         check_sklearn_version(meta, path / MODEL_JSON)
