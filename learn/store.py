@@ -4,7 +4,7 @@
                          checksum, metrics, training time / ranks, versions, weights sha256
     MODEL/weights.npz    linear: plain arrays, read with numpy allow_pickle=False
     MODEL/model.skops    knn / forest: skops document, loaded with an explicit allow-list
-    MODEL/weights.pt     mlp: a torch state_dict, read with torch.load(weights_only=True)
+    MODEL/weights.pt     mlp, subspace: a torch state_dict, read with torch.load(weights_only=True)
 
 Pickle is never loaded. Before any parser sees a weights file it must be a complete zip archive
 (all three formats are zips) whose sha256 matches model.json: a pickle payload (protocol
@@ -36,6 +36,23 @@ MODEL_JSON = "model.json"
 #: kind -> (estimator class, weights file name)
 KINDS = {"linear": (RidgeRegressor, "weights.npz"), "knn": (KNNRegressor, "model.skops"),
          "forest": (ForestRegressor, "model.skops"), "mlp": (MLPRegressor, "weights.pt")}
+#: Kinds trained on whole trajectories of a dataset, not on feature rows (their own fit and
+#: command-line path; the same directory format): kind -> (module:class, weights file name)
+TRAJECTORY_KINDS = {"subspace": ("learn.subspace:SubspaceModel", "weights.pt")}
+
+
+def kind_info(kind: str) -> tuple[type, str]:
+    """(estimator class, weights file name) of any stored kind."""
+    if kind in KINDS:
+        return KINDS[kind]
+    if kind in TRAJECTORY_KINDS:
+        import importlib
+
+        target, wname = TRAJECTORY_KINDS[kind]
+        mod, cls = target.split(":")
+        return getattr(importlib.import_module(mod), cls), wname
+    raise ModelError(f"unknown model kind {kind!r}; known: "
+                     f"{sorted(KINDS) + sorted(TRAJECTORY_KINDS)}")
 #: The only non-default skops types a model file may contain (skops trusts plain sklearn
 #: estimators and numpy/builtin containers itself). Anything else is refused by name.
 SKOPS_TRUSTED = (
@@ -84,7 +101,7 @@ def _weights_bytes(est) -> bytes:
         import skops.io as sio
 
         return sio.dumps(est.to_state())
-    elif est.kind == "mlp":
+    elif est.kind in ("mlp", "subspace"):
         import torch
 
         torch.save(est.to_state(), buf)
@@ -101,14 +118,16 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
     """
     path = Path(path)
     kind = getattr(estimator, "kind", None)
-    if kind not in KINDS:
+    if kind not in KINDS and kind not in TRAJECTORY_KINDS:
         raise ModelError(f"not a swatch estimator: {type(estimator).__name__}")
     if not hasattr(estimator, "n_features_in_"):
         raise ModelError(f"the {kind} estimator is not fitted")
     path.mkdir(parents=True, exist_ok=True)
     data = _weights_bytes(estimator)
-    wname = KINDS[kind][1]
+    wname = kind_info(kind)[1]
     doc = dict(meta or {})
+    if hasattr(estimator, "extra_meta"):  # a trajectory kind's own record (family, capacity)
+        doc.update(estimator.extra_meta())
     fs = doc.get("feature_set")
     if fs is not None and not isinstance(fs, dict):
         doc["feature_set"] = fs.to_dict()
@@ -222,7 +241,7 @@ def _read_weights(file: Path, expect: dict) -> bytes:
 
 
 def _decode(kind: str, params: dict, data: bytes, meta: dict, file: Path):
-    cls = KINDS[kind][0]
+    cls = kind_info(kind)[0]
     if kind == "linear":
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             odd = [n for n in z.namelist() if not n.endswith(".npy")]
@@ -251,6 +270,9 @@ def _decode(kind: str, params: dict, data: bytes, meta: dict, file: Path):
     if not isinstance(state, dict) or not all(isinstance(k, str) and torch.is_tensor(v)
                                               for k, v in state.items()):
         raise ModelError(f"{file}: expected a dict of tensors")
+    if kind in TRAJECTORY_KINDS:
+        return cls.from_state(params, state, int(meta["n_features"]), int(meta["n_outputs"]),
+                              meta=meta)
     return cls.from_state(params, state, int(meta["n_features"]), int(meta["n_outputs"]))
 
 
@@ -288,7 +310,7 @@ def read_meta(path: str | Path) -> dict:
     if meta["format_version"] != FORMAT_VERSION:
         raise ModelError(f"{mj}: format_version {meta['format_version']!r}; this swatch reads "
                          f"{FORMAT_VERSION}")
-    if meta["kind"] not in KINDS:
+    if meta["kind"] not in KINDS and meta["kind"] not in TRAJECTORY_KINDS:
         raise ModelError(f"{mj}: unknown model kind {meta['kind']!r}")
     return meta
 
@@ -299,10 +321,11 @@ def load_model(path: str | Path, feature_set=None) -> LoadedModel:
     meta = read_meta(path)
     if feature_set is not None:
         check_feature_set(meta, feature_set, path)
-    wname = meta["weights"].get("file", KINDS[meta["kind"]][1])
-    if wname != KINDS[meta["kind"]][1]:
+    want = kind_info(meta["kind"])[1]
+    wname = meta["weights"].get("file", want)
+    if wname != want:
         raise ModelError(f"{path / MODEL_JSON}: weights file {wname!r} is not the "
-                         f"{meta['kind']} format {KINDS[meta['kind']][1]!r}")
+                         f"{meta['kind']} format {want!r}")
     file = path / wname
     data = _read_weights(file, meta["weights"])
     try:

@@ -188,6 +188,11 @@ def rollout(model: RolloutModel, scene_data, start_frame: int = 0, n_steps: int 
     `pinned`). Frames are kept every `every` steps (0: only the start and the end) plus the
     last stable state. Returns a `RolloutResult`; never raises for an unstable model.
     """
+    own = getattr(model, "rollout_path", None)
+    if own is not None:  # a model with its own stepping (the subspace model: rollout.subspace)
+        return own(scene_data, start_frame, n_steps, every=every,
+                   boundary_layers=boundary_layers, exact_start=exact_start,
+                   keep_frames=keep_frames)
     scene = scene_data.scene
     if n_steps < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")

@@ -88,7 +88,8 @@ class LearnedModel(RolloutModel):
 
 
 def load_rollout_model(spec: str | Path) -> RolloutModel:
-    """`physics`, a spring-law directory (`learn.spring`), or any `learn.store` model dir."""
+    """`physics`, a spring-law directory (`learn.spring`), or any `learn.store` model dir
+    (a `subspace` one gives a model whose rollout the engine hands to `rollout.subspace`)."""
     if str(spec) == "physics":
         return PhysicsModel()
     path = Path(spec)
@@ -109,4 +110,8 @@ def load_rollout_model(spec: str | Path) -> RolloutModel:
         return SpringLaw.load(path)
     from learn.store import load_model
 
+    if kind == "subspace":  # steps its reduced state: its own rollout path (rollout.subspace)
+        from rollout.subspace import load_subspace
+
+        return load_subspace(load_model(path))
     return LearnedModel(load_model(path), name=str(kind))

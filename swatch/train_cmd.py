@@ -6,6 +6,8 @@ hands the fresh model to `rollout.dagger.run_dagger`, which rolls it out on trai
 relabels the drifted states with the physics, retrains, and records each round in model.json.
 `--model spring` fits the conservative spring law (`learn.spring`) on the train-split scenes
 of FEATS, read from the source dataset (it needs states along springs, not box features).
+`--model subspace` (`learn.subspace_train`) takes the DATASET itself as the positional argument:
+a PCA basis of one scene family's states and an MLP advancing the reduced state K steps.
 """
 
 from __future__ import annotations
@@ -17,13 +19,14 @@ import sys
 def build_parser() -> argparse.ArgumentParser:
     from learn.train import build_parser as train_parser
 
-    ap = train_parser(extra_kinds=("spring",))
+    ap = train_parser(extra_kinds=("spring", "subspace"))
     s = ap.add_argument_group("spring (the conservative learned spring law; needs --dataset)")
     s.add_argument("--spring-blind", action="store_true",
                    help="one force curve per spring offset for every cloth (do not scale the "
                         "basis by each scene's stiffness/mass)")
     s.add_argument("--spring-frame-stride", type=int, default=1,
                    help="use every K-th saved frame of each train scene (1)")
+    add_subspace_args(ap)
     g = ap.add_argument_group("self-correction (DAgger; needs --dataset)")
     g.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="after training, run ROUNDS rounds of DAgger: roll the model out on "
@@ -39,6 +42,85 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--dagger-scenes", type=int, nargs="+",
                    help="training scenes to roll out on (default: the train split)")
     return ap
+
+
+#: subspace option -> SubspaceModel parameter; the mlp options below are shared with it
+_SUBSPACE = {"components": "n_components", "energy": "energy", "k_steps": "k_steps",
+             "unroll": "unroll", "unroll_epochs": "unroll_epochs", "state_noise": "noise",
+             "sample_stride": "sample_stride", "basis_stride": "basis_stride",
+             "basis_method": "basis_method", "velocity_weight": "velocity_weight",
+             "component_weight": "component_weight"}
+_SHARED = {"hidden": "hidden", "depth": "depth", "activation": "activation", "lr": "lr",
+           "weight_decay": "weight_decay", "batch_size": "batch_size", "epochs": "epochs",
+           "backend": "backend"}
+#: options of other kinds that mean nothing to the subspace model
+_NOT_SUBSPACE = ("alpha", "no_intercept", "k", "weights", "trees", "variant", "max_depth",
+                 "min_samples_leaf", "max_features", "max_samples", "forest_rows", "noise",
+                 "max_rows", "pushforward", "schedule")
+
+
+def add_subspace_args(ap: argparse.ArgumentParser) -> None:
+    g = ap.add_argument_group(
+        "subspace (the positional argument is the DATASET; the mlp options --hidden, "
+        "--depth, --activation, --lr, --weight-decay, --batch-size, --epochs, --backend apply)")
+    c = g.add_mutually_exclusive_group()
+    c.add_argument("--components", type=int, metavar="C",
+                   help="PCA components of the basis (default: by --energy)")
+    c.add_argument("--energy", type=float, metavar="E",
+                   help="fewest components holding this fraction of the states' variance "
+                        "(default 0.9999)")
+    g.add_argument("--k-steps", type=int, metavar="K",
+                   help="solver steps per network evaluation; a multiple of the dataset's "
+                        "save_every (50)")
+    g.add_argument("--unroll", type=int, metavar="W",
+                   help="model steps per training window after the one-step epochs (4)")
+    g.add_argument("--unroll-epochs", type=int, help="epochs of unrolled windows (20)")
+    g.add_argument("--state-noise", type=float, metavar="SIGMA",
+                   help="noise on each window's start state, x each reduced coordinate's std "
+                        "(0.01)")
+    g.add_argument("--sample-stride", type=int, help="window starts every N saved frames, "
+                   "shifted by one every epoch (1)")
+    g.add_argument("--basis-stride", type=int, help="fit the basis on every N-th saved frame "
+                   "(1)")
+    g.add_argument("--basis-method", choices=["auto", "exact", "subspace"],
+                   help="full covariance eigendecomposition or block subspace iteration "
+                        "(auto: exact up to D = 4096)")
+    g.add_argument("--velocity-weight", type=float, help="weight of the velocity error (1)")
+    g.add_argument("--component-weight", type=float,
+                   help="share of the per-component standardised error in the loss (0.1)")
+    g.add_argument("--train-scenes", type=int, nargs="+", metavar="I",
+                   help="train on these scenes (default: the dataset config's train split)")
+    g.add_argument("--val-scenes", type=int, nargs="*", metavar="I",
+                   help="with --train-scenes: the val scenes (default none)")
+    g.add_argument("--split-seed", type=int, default=0,
+                   help="seed of the split hash (learn.features.split_of; default 0)")
+
+
+def subspace_params(args: argparse.Namespace) -> dict:
+    """SubspaceModel parameters from the command line; other kinds' options refused."""
+    for flag in _NOT_SUBSPACE:
+        if getattr(args, flag, None) not in (None, False, 0):
+            raise ValueError(f"--{flag.replace('_', '-')} is not a subspace option")
+    if args.dagger:
+        raise ValueError("--dagger is for per-vertex models, not the subspace model")
+    params = {name: getattr(args, flag) for flag, name in {**_SUBSPACE, **_SHARED}.items()
+              if getattr(args, flag, None) is not None}
+    params["seed"] = args.seed
+    return params
+
+
+def train_subspace(args: argparse.Namespace, comm) -> None:
+    """Fit the subspace model on the DATASET given as the positional argument."""
+    from learn.subspace_train import train_subspace as fit
+
+    if args.dataset and str(args.dataset) != str(args.feats):
+        raise ValueError("--model subspace reads the dataset given as the positional argument; "
+                         "drop --dataset")
+    if args.val_scenes and not args.train_scenes:
+        raise ValueError("--val-scenes needs --train-scenes")
+    fit(args.feats, args.out, subspace_params(args), comm, train_scenes=args.train_scenes,
+        val_scenes=args.val_scenes if args.train_scenes else None,
+        split_seed=args.split_seed, threads=args.threads)
 
 
 def train_spring(args: argparse.Namespace, comm) -> None:
@@ -65,6 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.model == "spring" and args.dagger:
         ap.error("--dagger is for per-vertex models, not the spring law")
+    if args.model != "subspace":
+        for flag in list(_SUBSPACE) + ["train_scenes", "val_scenes"]:
+            if getattr(args, flag, None) is not None:
+                ap.error(f"--{flag.replace('_', '-')} is a subspace option, not for --model "
+                         f"{args.model}")
     if (args.model == "spring" or args.dagger) and not args.dataset:
         ap.error(f"{'--model spring' if args.model == 'spring' else '--dagger'} needs "
                  "--dataset DIR (the source dataset of FEATS)")
@@ -76,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     with abort_on_error(comm):
         if args.model == "spring":
             train_spring(args, comm)
+            return 0
+        if args.model == "subspace":
+            train_subspace(args, comm)
             return 0
         run(args, comm)
         if args.dagger:

@@ -1,0 +1,595 @@
+"""The `subspace` model: a PCA basis of one scene family's states and an MLP that advances the
+reduced state K solver steps at a time (after Holden et al. 2019, "Subspace Neural Physics").
+
+A per-vertex model evaluates a network for every vertex at every step, so on this solver it
+can never be cheaper than the physics (docs/performance.md). Here the cloth's state is
+`s = (q, qd)`: the coordinates of its free vertices' positions in the pin frame on C principal
+components (`learn.pca`), and their velocities projected on the same components (the velocity
+of a motion inside the subspace lies in it). One network evaluation maps
+
+    z = (s - mu_s) / sigma_s,  inputs e(t), e(t + K dt), scene constants c
+    s(t + K dt) = s(t) + sigma_D * net(z, e(t), e(t + K dt), c) + mu_D
+
+where e are the scripted inputs (wind pull, handle offset and velocity; `learn.family`), known
+ahead of time, at both ends of the step. Its cost does not grow with the vertex count; decoding
+to vertices is one matrix-vector product (`decode`).
+
+Training (`fit`, data-parallel over MPI ranks like `learn.mlp`: one global permutation per
+epoch, every global batch the same windows for any rank count, gradients summed with mpi4py):
+
+- `epochs` epochs of one-step windows, then `unroll_epochs` epochs of windows of `unroll` model
+  steps unrolled from the true state at the window start, the loss on every step and the
+  gradient through the whole unroll, so the model learns to correct its own drift;
+- Gaussian noise of `noise` x each component's standard deviation added to the window's start
+  state (the targets stay the true trajectory), the references' second stability device;
+- loss: squared error of the predicted states, position coordinates in metres (so it is the
+  decoded vertex error) plus velocities scaled to the same size, and a share
+  `component_weight` of the per-component standardised error so that small components are
+  not left free to drift;
+- after every epoch the val scenes are rolled out in the reduced space over their whole
+  stored horizon (no physics needed) and the epoch with the lowest mean val error is kept.
+
+Inference runs in numpy float32 (measured: a 3x256 MLP on one vector takes 22 us in numpy
+against 50 us through torch's per-call overhead); training in torch float32.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import io
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learn.mlp import _ACTIVATIONS, _flat, _Reducer, _unflat_, build_net
+from learn.ordered import ordered_sum
+from learn.pca import PCABasis
+from learn.trajectories import FamilySplit, basis_rows, read_trajectories
+
+CHECKPOINT_NAME = "checkpoint.pt"
+BASIS_CHECKPOINT = "basis.npz"
+
+
+def _np_act(name: str) -> Callable[[np.ndarray], np.ndarray]:
+    if name == "relu":
+        return lambda h: np.maximum(h, 0.0, out=h)
+    if name == "tanh":
+        return lambda h: np.tanh(h, out=h)
+    if name == "silu":
+        return lambda h: h / (1.0 + np.exp(-h))
+    if name == "gelu":  # torch's exact (erf) GELU
+        from math import erf, sqrt
+
+        verf = np.vectorize(erf, otypes=[np.float32])
+        return lambda h: 0.5 * h * (1.0 + verf(h / np.float32(sqrt(2.0))))
+    raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {name!r}")
+
+
+class SubspaceModel:
+    """Basis + reduced dynamics of one scene family (scikit-learn conventions: hyper-
+    parameters in `__init__`, `fit(data, comm)` returns self, learned state ends in `_`)."""
+
+    kind = "subspace"
+
+    def __init__(self, n_components: int | None = None, energy: float | None = None,
+                 k_steps: int = 50, hidden: int = 256, depth: int = 3,
+                 activation: str = "silu", lr: float = 1e-3, weight_decay: float = 0.0,
+                 batch_size: int = 256, epochs: int = 20, unroll: int = 4,
+                 unroll_epochs: int = 20, noise: float = 0.01, sample_stride: int = 1,
+                 basis_stride: int = 1, basis_method: str = "auto",
+                 velocity_weight: float = 1.0, component_weight: float = 0.1,
+                 seed: int = 0, backend: str = "mpi"):
+        self.n_components = n_components
+        self.energy = energy
+        self.k_steps = k_steps
+        self.hidden = hidden
+        self.depth = depth
+        self.activation = activation
+        self.lr = lr
+        self.weight_decay = weight_decay
+        self.batch_size = batch_size
+        self.epochs = epochs
+        self.unroll = unroll
+        self.unroll_epochs = unroll_epochs
+        self.noise = noise
+        self.sample_stride = sample_stride
+        self.basis_stride = basis_stride
+        self.basis_method = basis_method
+        self.velocity_weight = velocity_weight
+        self.component_weight = component_weight
+        self.seed = seed
+        self.backend = backend
+
+    _PARAMS = ("n_components", "energy", "k_steps", "hidden", "depth", "activation", "lr",
+               "weight_decay", "batch_size", "epochs", "unroll", "unroll_epochs", "noise",
+               "sample_stride", "basis_stride", "basis_method", "velocity_weight",
+               "component_weight", "seed", "backend")
+
+    def get_params(self) -> dict:
+        return {k: getattr(self, k) for k in self._PARAMS}
+
+    def _check(self, save_every: int) -> int:
+        """K in saved frames; a clear error when save_every does not divide K."""
+        K = int(self.k_steps)
+        if K < 1:
+            raise ValueError(f"subspace: k_steps={self.k_steps} must be >= 1")
+        if K % int(save_every):
+            raise ValueError(
+                f"subspace: --k-steps {K} is not a multiple of the dataset's save_every "
+                f"{save_every}: a K-step model learns from saved frame f to frame f + "
+                f"K / save_every; use K = {save_every * max(1, round(K / save_every))} (or "
+                f"another multiple of {save_every}), or regenerate with a save_every that "
+                f"divides {K}")
+        if self.n_components is None and self.energy is None:
+            self.energy = 0.9999
+        for name in ("hidden", "batch_size", "unroll", "sample_stride", "basis_stride"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"subspace: {name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("epochs", "unroll_epochs", "depth"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"subspace: {name} must be >= 0, got {getattr(self, name)!r}")
+        if int(self.epochs) + int(self.unroll_epochs) < 1:
+            raise ValueError("subspace: epochs + unroll_epochs must be >= 1")
+        if not self.lr > 0 or self.noise < 0:
+            raise ValueError(f"subspace: need lr > 0 and noise >= 0, got {self.lr}, "
+                             f"{self.noise}")
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"subspace: activation must be one of {sorted(_ACTIVATIONS)}")
+        return K // int(save_every)
+
+    # ====================================================================== fitting
+    def fit(self, data: FamilySplit, comm=None, *, checkpoint_dir: str | Path | None = None,
+            threads: int | None = 1, log: Callable[[str], None] | None = None
+            ) -> SubspaceModel:
+        """Basis from the train scenes' positions, then the dynamics (see the module doc)."""
+        k = self._check(data.save_every)
+        if threads:
+            torch.set_num_threads(int(threads))
+        rank = 0 if comm is None else comm.Get_rank()
+        say = (log or print) if rank == 0 else (lambda *a, **kw: None)
+        ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
+        dim = 3 * data.n_free
+        self.family_ = data.family
+        self.constants_ = list(data.constants)
+        self.save_every_, self.dt_, self.width_ = data.save_every, data.dt, data.width
+        self.n_free_ = data.n_free
+
+        # ---- basis (cached in the checkpoint directory: a rerun after a kill skips it)
+        self.basis_ = self._fit_basis(data, comm, dim, ckdir, say)
+        C = self.basis_.n_components_
+        say(f"  basis: {C} components ({self.basis_.method_}), energy "
+            f"{self.basis_.energy_of(C):.6f}, fitted on {self.basis_.n_samples_} states")
+
+        # ---- reduced trajectories of this rank's scenes
+        train = self._reduce(data, data.train)
+        val = self._reduce(data, data.val)
+        self._fit_stats(train, k, comm)
+        self._fit_dynamics(train, val, k, comm, ckdir, say)
+        self.n_features_in_ = int(2 * C + 2 * len(self.time_inputs_) + len(self.constants_))
+        self.n_outputs_ = int(2 * C)
+        return self
+
+    def _fit_basis(self, data, comm, dim, ckdir, say) -> PCABasis:
+        params = {"n_components": self.n_components, "energy": self.energy,
+                  "method": self.basis_method, "seed": int(self.seed)}
+        tag = hashlib.sha256(json.dumps([params, self.basis_stride, data.splits["train"],
+                                         str(data.dataset.path.resolve())],
+                                        sort_keys=True).encode()).hexdigest()
+        cached = None if ckdir is None else ckdir / BASIS_CHECKPOINT
+        if cached is not None and cached.is_file():
+            with np.load(cached, allow_pickle=False) as z:
+                if str(z["tag"]) == tag:
+                    arrays = {k: z[k] for k in z.files if k not in ("tag", "method")}
+                    return PCABasis.from_arrays(params, arrays, str(z["method"]))
+        X = basis_rows(data.dataset, data.train, int(self.basis_stride))
+        if X.shape[0] == 0:
+            X = np.zeros((0, dim), dtype=np.float32)
+        basis = PCABasis(**params).fit(X, comm)
+        del X
+        if cached is not None and (comm is None or comm.Get_rank() == 0):
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            buf = io.BytesIO()
+            np.savez(buf, tag=np.array(tag), method=np.array(basis.method_),
+                     **basis.to_arrays())
+            from swatch.atomic import write_bytes_atomic
+
+            write_bytes_atomic(cached, buf.getvalue())
+        return basis
+
+    def _reduce(self, data: FamilySplit, indices: list[int]) -> list[dict]:
+        """Reduced trajectories `s = (q, qd)` (float64) with their inputs."""
+        U = self.basis_.components_
+        out = []
+        for fs in read_trajectories(data.dataset, indices, self.constants_):
+            q = self.basis_.transform(fs.x)
+            qd = np.asarray(fs.v, dtype=np.float64) @ U.T
+            out.append({"index": fs.index, "s": np.concatenate([q, qd], axis=1),
+                        "exo": fs.exo, "const": fs.const})
+        return out
+
+    def _fit_stats(self, train: list[dict], k: int, comm) -> None:
+        """Means and standard deviations of states, K-step changes, inputs and constants
+        over all train frames (ordered sums: the same for any rank count)."""
+        C2 = 2 * self.basis_.n_components_
+        n_time = train[0]["exo"].shape[1] if train else 0
+        n_time = int(n_time if comm is None else max(comm.allgather(n_time)))
+        nc = len(self.constants_)
+
+        def rows(key):
+            return [t[key] for t in train]
+
+        S = np.concatenate(rows("s")) if train else np.zeros((0, C2))
+        E = np.concatenate(rows("exo")) if train else np.zeros((0, n_time))
+        Cm = (np.concatenate([np.repeat(t["const"][None], len(t["s"]), 0) for t in train])
+              if train else np.zeros((0, nc)))
+        D = (np.concatenate([t["s"][k:] - t["s"][:-k] for t in train if len(t["s"]) > k])
+             if train else np.zeros((0, C2)))
+        if D.size == 0:
+            D = np.zeros((0, C2))
+
+        def moments(A):
+            def fn(B):
+                return (np.array([B.shape[0]], np.float64), B.sum(0), (B * B).sum(0))
+            n, s1, s2 = ordered_sum(comm, (A,), fn, block=4096)
+            n = max(float(n[0]), 1.0)
+            mu = s1 / n
+            var = np.maximum(s2 / n - mu * mu, 0.0)
+            return mu, np.sqrt(var)
+
+        self.s_mean_, self.s_std_ = moments(S)
+        self.d_mean_, self.d_std_ = moments(D)
+        e_mean, e_std = moments(E)
+        # time inputs that never vary (e.g. the handle of fixed pins) are dropped
+        self.time_inputs_ = [int(i) for i in np.nonzero(e_std > 0)[0]]
+        self.e_mean_, self.e_std_ = e_mean[self.time_inputs_], e_std[self.time_inputs_]
+        if nc:
+            self.c_mean_, self.c_std_ = moments(Cm)
+        else:
+            self.c_mean_, self.c_std_ = np.zeros(0), np.zeros(0)
+        for name in ("s_std_", "d_std_", "c_std_"):
+            a = getattr(self, name)  # a coordinate that does not vary is not rescaled
+            floor = 1e-9 * float(a.max()) if a.size and a.max() > 0 else 0.0
+            a[a <= floor] = 1.0
+        C = C2 // 2
+        # loss weights on the standardised state error: positions in metres, velocities
+        # scaled to the positions' size, plus a share of the per-component error
+        vq = self.s_std_[:C] ** 2
+        vv = self.s_std_[C:] ** 2
+        dq = max(float((self.d_std_[:C] ** 2).sum()), 1e-300)
+        dv = max(float((self.d_std_[C:] ** 2).sum()), 1e-300)
+        phys = np.concatenate([vq / dq, float(self.velocity_weight) * vv / dv])
+        phys /= phys.sum()
+        a = float(self.component_weight)
+        self.loss_weights_ = (1.0 - a) * phys + a * np.full(C2, 1.0 / C2)
+
+    # ---------------------------------------------------------------- tensors for training
+    def _tensors(self, scenes: list[dict]) -> dict:
+        """Standardised float32 tensors of a rank's scenes, frames stacked in scene order."""
+        if not scenes:
+            C2 = 2 * self.basis_.n_components_
+            return {"z": torch.zeros((0, C2)), "e": torch.zeros((0, len(self.time_inputs_))),
+                    "c": torch.zeros((0, len(self.constants_))), "starts": [], "frames": []}
+        z = np.concatenate([(t["s"] - self.s_mean_) / self.s_std_ for t in scenes])
+        e = np.concatenate([(t["exo"][:, self.time_inputs_] - self.e_mean_) / self.e_std_
+                            for t in scenes])
+        c = np.concatenate([np.repeat(((t["const"] - self.c_mean_) / self.c_std_)[None],
+                                      len(t["s"]), 0) for t in scenes])
+        frames = [len(t["s"]) for t in scenes]
+        starts = np.r_[0, np.cumsum(frames)[:-1]].astype(np.int64).tolist()
+        return {"z": torch.from_numpy(z.astype(np.float32)),
+                "e": torch.from_numpy(e.astype(np.float32)),
+                "c": torch.from_numpy(c.astype(np.float32)), "starts": starts,
+                "frames": frames}
+
+    def _torch_consts(self) -> dict:
+        return {"a": torch.from_numpy((self.d_std_ / self.s_std_).astype(np.float32)),
+                "b": torch.from_numpy((self.d_mean_ / self.s_std_).astype(np.float32)),
+                "w": torch.from_numpy(self.loss_weights_.astype(np.float32))}
+
+    @staticmethod
+    def _advance(net, z, e0, e1, c, tc):
+        """One model step in standardised state space (torch)."""
+        out = net(torch.cat([z, e0, e1, c], dim=1))
+        return z + out * tc["a"] + tc["b"]
+
+    def _windows(self, T: dict, k: int, window: int, offset: int) -> np.ndarray:
+        """Start rows (in T's stacked frames) of every window: starts every `sample_stride`
+        frames from `offset`, room for `window` model steps."""
+        rows = []
+        st = int(self.sample_stride)
+        for s0, F in zip(T["starts"], T["frames"], strict=True):
+            last = F - 1 - window * k
+            if last >= 0:
+                rows.append(s0 + np.arange(offset % st, last + 1, st))
+        return np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, np.int64)
+
+    def _fit_dynamics(self, train, val, k, comm, ckdir, say) -> None:
+        C2 = 2 * self.basis_.n_components_
+        n_in = C2 + 2 * len(self.time_inputs_) + len(self.constants_)
+        torch.manual_seed(int(self.seed))
+        net = build_net(n_in, C2, self.hidden, self.depth, self.activation)
+        with torch.no_grad():  # start near the identity map: small last layer
+            last = net[-1]
+            last.weight.mul_(0.1)
+            last.bias.zero_()
+        params = list(net.parameters())
+        for p in params:
+            p.grad = torch.zeros_like(p)
+        opt = torch.optim.AdamW(params, lr=float(self.lr), weight_decay=float(self.weight_decay))
+        T, V = self._tensors(train), self._tensors(val)
+        tc = self._torch_consts()
+        n_val = 0 if comm is None else comm.allreduce(len(val))
+        n_val = len(val) if comm is None else n_val
+        fingerprint = self._fingerprint(n_in, C2)
+        ckpt = None if ckdir is None else ckdir / CHECKPOINT_NAME
+        from learn.mlp import _read_checkpoint, _write_checkpoint
+
+        history: list[dict] = []
+        start = 0
+        best = (math.inf, -1, None)
+        reducer = _Reducer(comm, self.backend)
+        try:
+            state = _read_checkpoint(ckpt, comm)
+            if state is not None:
+                if state["fingerprint"] != fingerprint:
+                    raise ValueError(f"checkpoint {ckpt} belongs to another training run "
+                                     "(different data, basis or settings); delete it or train "
+                                     "into another --out")
+                net.load_state_dict(state["model"])
+                opt.load_state_dict(state["optimizer"])
+                start = int(state["epoch"]) + 1
+                history = json.loads(state["history"])
+                best = (float(state["best_score"]), int(state["best_epoch"]),
+                        state["best_model"] if int(state["best_epoch"]) >= 0 else None)
+            with torch.no_grad():  # identical start on every rank
+                flat = reducer.broadcast_(_flat([p.data for p in params]))
+                _unflat_(flat, [p.data for p in params])
+            total = int(self.epochs) + int(self.unroll_epochs)
+            B = int(self.batch_size)
+            for epoch in range(start, total):
+                phase1 = epoch < int(self.epochs)
+                window = 1 if phase1 else int(self.unroll)
+                e_in = epoch if phase1 else epoch - int(self.epochs)
+                n_ep = int(self.epochs) if phase1 else int(self.unroll_epochs)
+                rows = self._windows(T, k, window, epoch)
+                counts = [len(rows)] if comm is None else comm.allgather(len(rows))
+                rank = 0 if comm is None else comm.Get_rank()
+                n_tot, off = int(sum(counts)), int(sum(counts[:rank]))
+                if n_tot == 0:
+                    raise ValueError(f"subspace: no training window of {window} model steps "
+                                     f"of K = {self.k_steps} fits in the train trajectories")
+                perm = np.random.default_rng([int(self.seed), epoch]).permutation(n_tot)
+                steps = math.ceil(n_tot / B)
+                loss_sum = 0.0
+                net.train()
+                for s in range(steps):
+                    gb = perm[s * B:(s + 1) * B]
+                    mine = (gb >= off) & (gb < off + len(rows))
+                    noise = np.random.default_rng([int(self.seed), epoch, s, 7]).standard_normal(
+                        (gb.size, C2)).astype(np.float32)[mine] * np.float32(self.noise)
+                    r0 = torch.from_numpy(rows[gb[mine] - off])
+                    opt.zero_grad(set_to_none=False)
+                    lsum = torch.zeros(())
+                    if r0.numel():
+                        z = T["z"][r0] + torch.from_numpy(noise)
+                        c = T["c"][r0]
+                        for j in range(window):
+                            z = self._advance(net, z, T["e"][r0 + j * k], T["e"][r0 + (j + 1) * k],
+                                              c, tc)
+                            err = z - T["z"][r0 + (j + 1) * k]
+                            lsum = lsum + (err * err * tc["w"]).sum()
+                        (lsum / (gb.size * window)).backward()
+                    flat = reducer.sum_(_flat([p.grad for p in params]
+                                              + [lsum.detach().reshape(1)]))
+                    _unflat_(flat[:-1], [p.grad for p in params])
+                    loss_sum += float(flat[-1])
+                    lr = float(self.lr) * 0.5 * (1.0 + math.cos(math.pi * (e_in * steps + s)
+                                                               / max(n_ep * steps, 1)))
+                    for g in opt.param_groups:
+                        g["lr"] = lr
+                    opt.step()
+                net.eval()
+                rec = {"epoch": epoch, "window": window, "train_loss": loss_sum / (n_tot * window)}
+                if n_val:
+                    vm = self._val_error(net, V, k, tc, comm)
+                    rec.update(vm)
+                    score = vm["val_rel_rmse_mean"]
+                    if score < best[0]:
+                        best = (score, epoch, copy.deepcopy(net.state_dict()))
+                history.append(rec)
+                say("  epoch {}/{} (window {}): train loss {:.4g}{}".format(
+                    epoch + 1, total, window, rec["train_loss"],
+                    f", val rel_rmse mean {rec['val_rel_rmse_mean']:.4g} at 1k "
+                    f"{rec['val_rel_rmse_1000']:.4g}" if n_val else ""))
+                if ckpt is not None:
+                    _write_checkpoint(ckpt, comm, {
+                        "model": net.state_dict(), "optimizer": opt.state_dict(),
+                        "epoch": epoch, "history": json.dumps(history),
+                        "fingerprint": fingerprint, "best_score": best[0],
+                        "best_epoch": best[1],
+                        "best_model": best[2] if best[2] is not None else net.state_dict()})
+        finally:
+            reducer.close()
+        if best[2] is not None:
+            net.load_state_dict(best[2])
+        net.eval()
+        self.net_ = net
+        self.best_epoch_ = int(best[1]) if best[2] is not None else int(total - 1)
+        self.history_ = history
+        self._export()
+
+    def _val_error(self, net, V: dict, k: int, tc: dict, comm) -> dict:
+        """Reduced-space rollouts of the val scenes over their stored horizon (from frame 0):
+        mean over scenes of the position error's rel_rmse over every model step, and at the
+        step nearest 1,000 (truncation not included)."""
+        C = self.basis_.n_components_
+        scale = torch.from_numpy(self.s_std_[:C].astype(np.float32))
+        norm = math.sqrt(self.n_free_) * self.width_
+        at = max(1, round(1000 / (k * self.save_every_)))
+        tot = np.zeros(3)
+        with torch.no_grad():
+            for s0, F in zip(V["starts"], V["frames"], strict=True):
+                n_steps = (F - 1) // k
+                if n_steps < 1:
+                    continue
+                z = V["z"][s0:s0 + 1]
+                c = V["c"][s0:s0 + 1]
+                errs = []
+                for j in range(n_steps):
+                    z = self._advance(net, z, V["e"][s0 + j * k:s0 + j * k + 1],
+                                      V["e"][s0 + (j + 1) * k:s0 + (j + 1) * k + 1], c, tc)
+                    d = (z[0, :C] - V["z"][s0 + (j + 1) * k, :C]) * scale
+                    errs.append(float(torch.sqrt((d * d).sum())) / norm)
+                errs = np.nan_to_num(np.array(errs), nan=1e9, posinf=1e9)
+                tot += [1.0, errs.mean(), errs[min(at, n_steps) - 1]]
+        if comm is not None and comm.Get_size() > 1:
+            tot = ordered_sum(comm, (tot[None],), lambda b: (b.sum(0),), block=1)[0]
+        n = max(tot[0], 1.0)
+        return {"val_rel_rmse_mean": float(tot[1] / n), "val_rel_rmse_1000": float(tot[2] / n)}
+
+    def _fingerprint(self, n_in: int, n_out: int) -> str:
+        h = hashlib.sha256(json.dumps([self.get_params(), n_in, n_out, self.constants_,
+                                       self.time_inputs_], sort_keys=True,
+                                      default=str).encode())
+        for a in (self.basis_.components_, self.s_mean_, self.s_std_, self.d_mean_,
+                  self.d_std_, self.e_mean_, self.e_std_, self.c_mean_, self.c_std_):
+            h.update(np.ascontiguousarray(a, np.float64).tobytes())
+        return h.hexdigest()
+
+    # ====================================================================== inference
+    def _export(self) -> None:
+        """numpy float32 copies of the network and the decode matrices (inference path)."""
+        lin = [m for m in self.net_ if isinstance(m, torch.nn.Linear)]
+        self._layers = [(m.weight.detach().numpy().T.astype(np.float32).copy(),
+                         m.bias.detach().numpy().astype(np.float32).copy()) for m in lin]
+        self._act = _np_act(self.activation)
+        C = self.basis_.n_components_
+        U = self.basis_.components_
+        self._a = (self.d_std_ / self.s_std_)
+        self._b = (self.d_mean_ / self.s_std_)
+        # decode straight from the standardised state: x = x0 + z_q @ Uq, v = v0 + z_v @ Uv
+        self._Uq = (self.s_std_[:C, None] * U).astype(np.float32)
+        self._Uv = (self.s_std_[C:, None] * U).astype(np.float32)
+        self._x0 = (self.basis_.mean_ + self.s_mean_[:C] @ U).astype(np.float32)
+        self._v0 = (self.s_mean_[C:] @ U).astype(np.float32)
+
+    @property
+    def n_components_(self) -> int:
+        return self.basis_.n_components_
+
+    def n_parameters(self) -> int:
+        """Trainable parameters of the dynamics network."""
+        return int(sum(p.numel() for p in self.net_.parameters()))
+
+    def capacity(self) -> dict:
+        """What the report's capacity sweep reads: components, K, width, depth, parameters."""
+        return {"components": self.n_components_, "k_steps": int(self.k_steps),
+                "hidden": int(self.hidden), "depth": int(self.depth),
+                "parameters": self.n_parameters(),
+                "basis_numbers": int(self.basis_.components_.size),
+                "state_dim": 2 * self.n_components_}
+
+    def encode(self, x_rel: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
+        """Standardised reduced state `z` (float64) of one pin-frame state `(D,)`."""
+        U = self.basis_.components_
+        s = np.concatenate([(np.asarray(x_rel, np.float64) - self.basis_.mean_) @ U.T,
+                            np.asarray(v_rel, np.float64) @ U.T])
+        return (s - self.s_mean_) / self.s_std_
+
+    def standard_inputs(self, exo: np.ndarray) -> np.ndarray:
+        """The used time inputs of `learn.family.SceneInputs.at`, standardised, float32."""
+        return ((np.asarray(exo)[self.time_inputs_] - self.e_mean_) / self.e_std_).astype(
+            np.float32)
+
+    def standard_constants(self, const: np.ndarray) -> np.ndarray:
+        return ((np.asarray(const, np.float64) - self.c_mean_) / self.c_std_).astype(np.float32)
+
+    def net_out(self, inp: np.ndarray) -> np.ndarray:
+        """The network on one float32 input vector (numpy)."""
+        h = inp
+        last = len(self._layers) - 1
+        for i, (W, b) in enumerate(self._layers):
+            h = h @ W + b
+            if i < last:
+                h = self._act(h)
+        return h
+
+    def step(self, z: np.ndarray, e0: np.ndarray, e1: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """z(t + K dt) from z(t), standardised inputs at both ends and constants."""
+        out = self.net_out(np.concatenate([z.astype(np.float32), e0, e1, c]))
+        return z + out * self._a + self._b
+
+    def decode(self, z: np.ndarray) -> np.ndarray:
+        """Free-vertex positions `(D,)` float32, pin frame, of a standardised state."""
+        C = self.basis_.n_components_
+        return z[:C].astype(np.float32) @ self._Uq + self._x0
+
+    def decode_velocity(self, z: np.ndarray) -> np.ndarray:
+        C = self.basis_.n_components_
+        return z[C:].astype(np.float32) @ self._Uv + self._v0
+
+    # ====================================================================== storage
+    def to_state(self) -> dict:
+        """A plain dict of tensors (learn.store writes it; read back with weights_only)."""
+        st = {"net." + k: v for k, v in self.net_.state_dict().items()}
+        for k, a in self.basis_.to_arrays().items():
+            st["basis." + k] = torch.from_numpy(np.asarray(a, np.float64))
+        for k in ("s_mean_", "s_std_", "d_mean_", "d_std_", "e_mean_", "e_std_", "c_mean_",
+                  "c_std_", "loss_weights_"):
+            st["stats." + k] = torch.from_numpy(np.asarray(getattr(self, k), np.float64))
+        st["stats.time_inputs_"] = torch.tensor(self.time_inputs_, dtype=torch.int64)
+        return st
+
+    def extra_meta(self) -> dict:
+        """What model.json records beside the weights (learn.store.save_model adds it)."""
+        return {"family": self.family_, "constants": self.constants_,
+                "time_inputs": [int(i) for i in self.time_inputs_],
+                "save_every": int(self.save_every_), "dt": float(self.dt_),
+                "width": float(self.width_), "n_free": int(self.n_free_),
+                "basis": {"method": self.basis_.method_, "components": self.n_components_,
+                          "energy": self.basis_.energy_of(self.n_components_),
+                          "states": int(self.basis_.n_samples_),
+                          "residual": float(self.basis_.residual_),
+                          "total_variance": float(self.basis_.total_variance_)},
+                "capacity": self.capacity(), "best_epoch": int(self.best_epoch_)}
+
+    @classmethod
+    def from_state(cls, params: dict, state: dict, n_features: int, n_outputs: int,
+                   meta: dict | None = None) -> SubspaceModel:
+        meta = meta or {}
+        est = cls(**params)
+        basis = {k[6:]: v.numpy() for k, v in state.items() if k.startswith("basis.")}
+        est.basis_ = PCABasis.from_arrays(
+            {"n_components": params.get("n_components"), "energy": params.get("energy"),
+             "method": params.get("basis_method", "auto"), "seed": params.get("seed", 0)},
+            basis, meta.get("basis", {}).get("method", "exact"))
+        for k, v in state.items():
+            if k.startswith("stats.") and k != "stats.time_inputs_":
+                setattr(est, k[6:], v.numpy().astype(np.float64))
+        est.time_inputs_ = [int(i) for i in state["stats.time_inputs_"].tolist()]
+        C2 = 2 * est.basis_.n_components_
+        est.constants_ = list(meta.get("constants", []))
+        n_in = C2 + 2 * len(est.time_inputs_) + len(est.constants_)
+        if n_in != int(n_features) or C2 != int(n_outputs):
+            raise ValueError(f"subspace weights: {n_in} inputs / {C2} outputs, model.json "
+                             f"records {n_features} / {n_outputs}")
+        net = build_net(n_in, C2, est.hidden, est.depth, est.activation)
+        net.load_state_dict({k[4:]: v for k, v in state.items() if k.startswith("net.")},
+                            strict=True)
+        net.eval()
+        est.net_ = net
+        est.family_ = meta.get("family")
+        est.save_every_ = int(meta.get("save_every", 1))
+        est.dt_ = float(meta.get("dt", 0.001))
+        est.width_ = float(meta.get("width", 1.0))
+        est.n_free_ = int(meta.get("n_free", est.basis_.n_features_in_ // 3))
+        est.best_epoch_ = int(meta.get("best_epoch", -1))
+        est.history_ = list(meta.get("training", {}).get("history", []))
+        est.n_features_in_, est.n_outputs_ = int(n_features), int(n_outputs)
+        est._export()
+        return est

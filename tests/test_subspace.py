@@ -1,0 +1,321 @@
+"""The subspace model: a rank-count independent basis, its truncation error, a model that
+tracks its one training trajectory, exact save/load, family checks, exact pins, the rollout
+path through the engine and the CLI, and the long run without the truth.
+
+Run as a script under mpiexec (`python -m mpi4py tests/test_subspace.py DATASET`), this file
+fits the basis on the ranks' shares of a family dataset and (on rank 0) on all states
+serially, with both methods, and prints whether the bits agree.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from mpirun import run_mpi, run_swatch  # noqa: E402
+
+from factory.config import load_config, sample_scene  # noqa: E402
+from factory.shards import write_dummy_dataset  # noqa: E402
+
+
+def family_config(**time):
+    return load_config({
+        "name": "fam", "n_scenes": 8, "seed": 3,
+        "grid": {"rows": 7, "cols": 7, "spacing": 0.025},
+        "pin": {"modes": ["two_corners"]}, "wind": {"modes": ["gusty"]},
+        "orientation": {"modes": ["vertical"]}, "sphere": {"probability": 0.0},
+        "ground": {"probability": 0.0}, "material": {"friction": 0.0},
+        "time": {"n_steps": 200, "save_every": 5, **time}})
+
+
+def family_scenes(n=8, **time):
+    cfg = family_config(**time)
+    return [sample_scene(cfg, cfg.seed, i) for i in range(n)]
+
+
+@pytest.fixture(scope="module")
+def fam(tmp_path_factory):
+    """A family dataset: 7x7 cloths hanging from two corners in gusty wind, 200 steps."""
+    return write_dummy_dataset(tmp_path_factory.mktemp("fam") / "data", family_scenes(),
+                               scenes_per_shard=3)
+
+
+SMALL = {"n_components": 12, "k_steps": 10, "hidden": 32, "depth": 2, "epochs": 3,
+         "unroll": 2, "unroll_epochs": 2, "batch_size": 32}
+
+
+@pytest.fixture(scope="module")
+def trained(fam, tmp_path_factory):
+    from learn.subspace_train import train_subspace
+
+    out = tmp_path_factory.mktemp("model") / "m"
+    return train_subspace(fam.path, out, SMALL, train_scenes=[0, 1, 2, 3, 4, 5],
+                          val_scenes=[6, 7], log=lambda *a: None)
+
+
+# ------------------------------------------------------------------ the basis
+def compare_bases(comm, dataset_path: str) -> dict:
+    """The basis fitted on the ranks' contiguous shares vs on all states on rank 0."""
+    from factory.shards import Dataset
+    from learn.pca import PCABasis
+    from learn.trajectories import basis_rows, load_family
+
+    ds = Dataset(dataset_path)
+    data = load_family(ds, comm, train=list(range(6)), val=[])
+    X = basis_rows(ds, data.train)
+    out = {"size": comm.Get_size(), "rows_here": int(X.shape[0])}
+    for method, kw in (("exact", {"n_components": 20}),
+                       ("subspace", {"n_components": 10, "iterations": 8})):
+        b = PCABasis(method=method, **kw).fit(X, comm)
+        if comm.Get_rank() == 0:
+            ref = PCABasis(method=method, **kw).fit(basis_rows(ds, data.splits["train"]))
+            out[method] = {
+                "components_equal": bool(np.array_equal(b.components_, ref.components_)),
+                "mean_equal": bool(np.array_equal(b.mean_, ref.mean_)),
+                "variance_equal": bool(np.array_equal(b.explained_variance_,
+                                                      ref.explained_variance_)),
+                "n": int(b.n_samples_), "residual": float(b.residual_)}
+    return out
+
+
+def test_basis_is_identical_on_one_and_two_ranks(fam):
+    proc = run_mpi(2, [__file__, str(fam.path)], timeout=240)
+    line = [s for s in proc.stdout.splitlines() if s.startswith("RESULT ")]
+    assert line, proc.stdout + proc.stderr
+    r = json.loads(line[-1][7:])
+    assert r["size"] == 2 and r["rows_here"] > 0
+    for method in ("exact", "subspace"):
+        assert r[method]["n"] == 6 * 41
+        assert r[method]["components_equal"], r  # the same bits, not merely close
+        assert r[method]["mean_equal"] and r[method]["variance_equal"]
+    assert r["subspace"]["residual"] < 1e-6  # subspace iteration converged
+
+
+def test_swatch_train_on_two_ranks_gives_the_serial_basis(fam, tmp_path):
+    """The command itself: rank shares read by `load_family`, the same basis bits."""
+    import torch
+
+    args = ["--model", "subspace", "--components", "8", "--k-steps", "10", "--hidden", "16",
+            "--depth", "1", "--epochs", "1", "--unroll-epochs", "1", "--unroll", "2"]
+    run_swatch(0, "train", str(fam.path), "--out", str(tmp_path / "one"), *args, timeout=240)
+    proc = run_swatch(2, "train", str(fam.path), "--out", str(tmp_path / "two"), *args,
+                      timeout=240)
+    assert proc.stdout.count("epoch 1/2") == 1  # only rank 0 reports
+    one, two = (torch.load(tmp_path / d / "weights.pt", weights_only=True)
+                for d in ("one", "two"))
+    for key in ("basis.components", "basis.mean", "basis.explained_variance"):
+        assert torch.equal(one[key], two[key]), key
+    meta = json.loads((tmp_path / "two" / "model.json").read_text())
+    assert meta["training"]["ranks"] == 2 and meta["kind"] == "subspace"
+
+
+def test_subspace_iteration_matches_the_exact_eigenvectors():
+    from learn.pca import PCABasis
+
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(400, 30)) * np.geomspace(10, 0.01, 30)
+    X = A @ np.linalg.qr(rng.normal(size=(90, 30)))[0].T + 3.0
+    ex = PCABasis(n_components=8, method="exact").fit(X)
+    it = PCABasis(n_components=8, method="subspace", oversample=8, iterations=10).fit(X)
+    np.testing.assert_allclose(np.abs(ex.components_ @ it.components_.T), np.eye(8),
+                               atol=1e-8)
+    np.testing.assert_allclose(it.explained_variance_, ex.explained_variance_, rtol=1e-10)
+    # the energy rule: the fewest components holding the asked share of the variance
+    en = PCABasis(energy=0.99, method="exact").fit(X)
+    assert en.energy_of(en.n_components_) >= 0.99 > en.energy_of(en.n_components_ - 1)
+
+
+def test_truncation_error_of_held_out_states_falls_with_components(trained):
+    rep = trained.meta["metrics"]["truncation_val"]
+    assert rep["scenes"] == 2  # the val scenes: states the basis never saw
+    counts = sorted(int(c) for c in rep["components"])
+    assert counts == [1, 2, 4, 8, 12]
+    errs = [rep["components"][str(c)]["mean_all_frames"] for c in counts]
+    assert all(b <= a for a, b in zip(errs, errs[1:], strict=False)), errs
+    assert errs[-1] < 0.5 * errs[0]  # adding components buys real accuracy
+    energy = [rep["components"][str(c)]["energy"] for c in counts]
+    assert energy == sorted(energy) and energy[-1] < 1.0
+
+
+def test_one_trajectory_with_all_components_is_tracked_closely(fam, tmp_path):
+    """All components (the trajectory's rank) and K = save_every: the model replays the
+    scene it was trained on through the rollout engine, beside the physics."""
+    from factory.shards import Dataset
+    from learn.subspace_train import train_subspace
+    from rollout.engine import rollout
+    from rollout.models import load_rollout_model
+
+    params = {"n_components": 3 * 47, "k_steps": 5, "hidden": 64, "depth": 2, "epochs": 150,
+              "unroll": 4, "unroll_epochs": 20, "batch_size": 8, "lr": 3e-3, "noise": 1e-3}
+    res = train_subspace(fam.path, tmp_path / "one", params, train_scenes=[2],
+                         log=lambda *a: None)
+    assert res.meta["capacity"]["components"] == 40  # 41 frames span 40 directions
+    assert res.meta["basis"]["energy"] == pytest.approx(1.0, abs=1e-12)
+    model = load_rollout_model(tmp_path / "one")
+    r = rollout(model, Dataset(fam.path).read_scene(2), n_steps=200, keep_frames=False)
+    assert r.stable_steps == 200 and r.stop_reason is None
+    assert r.model_evals == 40  # one network evaluation every K = 5 steps
+    assert r.rel_rmse_at(100) < 0.01 and r.rel_rmse_at(200) < 0.02, r.rmse[[99, 199]]
+
+
+# ------------------------------------------------------------------ storage and input checks
+def test_save_load_round_trips_exactly(trained, tmp_path):
+    import torch
+
+    from learn.store import load_model, save_model
+
+    est = trained.estimator
+    again = load_model(trained.path).estimator
+    for a, b in ((est.basis_.components_, again.basis_.components_),
+                 (est.basis_.mean_, again.basis_.mean_), (est.s_std_, again.s_std_),
+                 (est.d_mean_, again.d_mean_), (est.e_std_, again.e_std_)):
+        assert np.array_equal(a, b)
+    sd_a, sd_b = est.net_.state_dict(), again.net_.state_dict()
+    assert all(torch.equal(sd_a[k], sd_b[k]) for k in sd_a)
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=2 * est.n_components_)
+    e0, e1 = (rng.normal(size=len(est.time_inputs_)).astype(np.float32) for _ in range(2))
+    c = rng.normal(size=len(est.constants_)).astype(np.float32)
+    assert np.array_equal(est.step(z, e0, e1, c), again.step(z, e0, e1, c))
+    assert np.array_equal(est.decode(z), again.decode(z))
+    # and saving the reloaded model writes the same weights bytes
+    doc = save_model(tmp_path / "copy", again, {k: v for k, v in trained.meta.items()
+                                                if k not in ("weights",)})
+    assert doc["weights"]["sha256"] == trained.meta["weights"]["sha256"]
+    cap = trained.meta["capacity"]
+    assert cap == {"components": 12, "k_steps": 10, "hidden": 32, "depth": 2,
+                   "parameters": est.n_parameters(), "basis_numbers": 12 * 3 * 47,
+                   "state_dim": 24}
+
+
+def swatch(capsys, *argv: str) -> tuple[int, str]:
+    """The `swatch` command in process (exit code, stderr): the CLI's own error path."""
+    from swatch.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse
+        code = exc.code
+    return code, capsys.readouterr().err
+
+
+def test_a_dataset_of_several_families_is_refused_by_name(tmp_path, capsys):
+    scenes = family_scenes(4)
+    scenes[2] = scenes[2].replace(rows=8)
+    ds = write_dummy_dataset(tmp_path / "mixed", scenes)
+    code, err = swatch(capsys, "train", str(ds.path), "--model", "subspace", "--out",
+                       str(tmp_path / "m"))
+    assert code == 1
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err  # one line, no traceback
+    assert "scene 2" in lines[0] and "rows is 8, not 7" in lines[0], lines[0]
+    assert not (tmp_path / "m" / "model.json").exists()
+
+
+def test_k_steps_must_be_a_multiple_of_save_every(fam, tmp_path, capsys):
+    code, err = swatch(capsys, "train", str(fam.path), "--model", "subspace", "--out",
+                       str(tmp_path / "m"), "--k-steps", "12")
+    assert code == 1 and len(err.strip().splitlines()) == 1, err
+    assert "--k-steps 12 is not a multiple of the dataset's save_every 5" in err
+    code, err = swatch(capsys, "train", str(fam.path), "--model", "mlp", "--out",
+                       str(tmp_path / "m2"), "--k-steps", "10")
+    assert code == 2 and "--k-steps is a subspace option" in err
+
+
+def test_a_feature_directory_is_refused(tmp_path, capsys):
+    (tmp_path / "feats").mkdir()
+    (tmp_path / "feats" / "features.json").write_text("{}")
+    code, err = swatch(capsys, "train", str(tmp_path / "feats"), "--model", "subspace",
+                       "--out", str(tmp_path / "m"))
+    assert code == 1 and "reads the dataset itself" in err
+
+
+# ------------------------------------------------------------------ rollout
+def test_rollout_through_the_engine_and_cli(trained, fam, tmp_path, capsys):
+    from factory.shards import Dataset
+    from rollout.engine import rollout
+    from rollout.models import load_rollout_model
+    from rollout.subspace import SubspaceRolloutResult
+
+    model = load_rollout_model(trained.path)
+    sd = Dataset(fam.path).read_scene(7)
+    r = rollout(model, sd, n_steps=150, every=10)
+    assert isinstance(r, SubspaceRolloutResult)
+    assert r.model_evals == 15 and r.timed_steps == 150
+    assert len(r.rmse) == r.steps_done and np.isfinite(r.rmse[:r.stable_steps]).all()
+    assert r.cost > 0 and r.cost_at_fps(60) > 0
+    pinned = r.pinned
+    assert np.array_equal(r.x[:, pinned], r.x_true[:, pinned])  # pins follow their script
+    # the CLI: metrics.json with the cost split, VTK series beside the truth
+    code, err = swatch(capsys, "rollout", str(trained.path), "--dataset", str(fam.path),
+                       "--scene", "7", "--steps", "100", "--out", str(tmp_path / "r"),
+                       "--every", "20")
+    assert code == 0, err
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    rec = m["scenes"][0]
+    assert rec["decode_every"] == 10 and rec["model_evals"] == 10
+    assert rec["cost_60fps"] > 0 and rec["speedup"] > 0
+    assert m["model"]["capacity"]["components"] == 12
+    assert (tmp_path / "r" / "rollout.pvd").is_file() and (tmp_path / "r" / "truth.pvd").is_file()
+    code, err = swatch(capsys, "rollout", str(trained.path), "--dataset", str(fam.path),
+                       "--scene", "7", "--steps", "10", "--out", str(tmp_path / "r2"),
+                       "--boundary-layers", "1")
+    assert code == 1 and "--boundary-layers does not apply" in err
+
+
+def test_handle_pins_are_exact_and_other_families_refused(tmp_path):
+    from learn.family import FamilyError
+    from learn.subspace_train import train_subspace
+    from rollout.engine import rollout
+    from rollout.models import load_rollout_model
+
+    scenes = [s.replace(pin="handle", handle_amplitude=0.02 + 0.005 * i,
+                        handle_frequency=1.0 + 0.3 * i, handle_axis=(1.0, 0.3, 0.2))
+              for i, s in enumerate(family_scenes(4, n_steps=100))]
+    ds = write_dummy_dataset(tmp_path / "h", scenes)
+    res = train_subspace(ds.path, tmp_path / "m", {**SMALL, "epochs": 1, "unroll_epochs": 0},
+                         train_scenes=[0, 1, 2], log=lambda *a: None)
+    assert {"handle_amplitude", "handle_frequency"} <= set(res.meta["constants"])
+    model = load_rollout_model(tmp_path / "m")
+    sd = ds.read_scene(3)
+    r = rollout(model, sd, n_steps=100, every=1)
+    p = r.pinned
+    assert np.abs(r.x_true[-1, p] - r.x_true[0, p]).max() > 1e-3  # the pins do move
+    assert np.array_equal(r.x[:, p], r.x_true[:, p])  # and the decode puts them exactly
+    other = write_dummy_dataset(tmp_path / "o", [family_scenes(1)[0].replace(spacing=0.03)])
+    with pytest.raises(FamilyError, match="spacing is 0.03, not 0.025"):
+        rollout(model, other.read_scene(0), n_steps=10)
+
+
+def test_stability_run_checks_without_the_truth(trained, fam):
+    from factory.shards import Dataset
+    from rollout.models import load_rollout_model
+    from rollout.subspace import stability_run, truth_energy
+
+    model = load_rollout_model(trained.path)
+    sd = Dataset(fam.path).read_scene(6)
+    ref = truth_energy(sd.scene, 400)
+    assert ref["min"] < ref["max"]
+    out = stability_run(model, sd, 3000, energy_every=100)
+    assert out["steps"] + 10 * (out["stop_reason"] is not None) >= 10
+    assert out["energy"]["every_steps"] == 100
+    if out["stop_reason"] is None:
+        assert out["steps"] == 3000 and np.isfinite(out["energy"]["max"])
+    # an energy bound the physics itself breaks stops the run and says so
+    tight = stability_run(model, sd, 3000, energy_every=100, energy_bound=(0.0, 0.0))
+    assert tight["stop_reason"] in ("energy", "stretch", "nonfinite")
+
+
+if __name__ == "__main__":
+    from mpi4py import MPI
+
+    result = compare_bases(MPI.COMM_WORLD, sys.argv[1])
+    if MPI.COMM_WORLD.Get_rank() == 0:
+        print("RESULT " + json.dumps(result), flush=True)
