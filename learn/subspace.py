@@ -53,6 +53,19 @@ from learn.trajectories import FamilySplit, basis_rows, read_trajectories
 
 CHECKPOINT_NAME = "checkpoint.pt"
 BASIS_CHECKPOINT = "basis.npz"
+#: the reduced state's second half: velocities projected on the basis, or the change of the
+#: positions' coordinates over the last K steps (Holden et al.'s two frames)
+STATES = ("velocity", "history")
+
+
+def state_rows(state: str, q: np.ndarray, qd: np.ndarray, k: int) -> np.ndarray:
+    """State rows `(F, 2C)` of a trajectory's saved frames: `(q, qd)` (`velocity`), or
+    `(q, q(f) - q(f - k))` (`history`; before the first frame the cloth was at rest at its
+    start state, so q(f - k) = q(0) for f < k)."""
+    if state == "velocity":
+        return np.concatenate([q, qd], axis=1)
+    prev = q[np.maximum(np.arange(q.shape[0]) - k, 0)]
+    return np.concatenate([q, q - prev], axis=1)
 
 
 def _np_act(name: str) -> Callable[[np.ndarray], np.ndarray]:
@@ -77,26 +90,30 @@ class SubspaceModel:
     kind = "subspace"
 
     def __init__(self, n_components: int | None = None, energy: float | None = None,
-                 k_steps: int = 50, hidden: int = 256, depth: int = 3,
-                 activation: str = "silu", lr: float = 1e-3, weight_decay: float = 0.0,
-                 batch_size: int = 256, epochs: int = 20, unroll: int = 4,
-                 unroll_epochs: int = 20, noise: float = 0.01, sample_stride: int = 1,
-                 basis_stride: int = 1, basis_method: str = "auto",
+                 k_steps: int = 50, state: str = "velocity", hidden: int = 256,
+                 depth: int = 3, activation: str = "silu", lr: float = 1e-3,
+                 unroll_lr: float | None = None, weight_decay: float = 0.0,
+                 batch_size: int = 256, epochs: int = 20, unroll: int = 8,
+                 unroll_epochs: int = 20, noise: float = 0.01, clip: float = 1.0,
+                 sample_stride: int = 1, basis_stride: int = 1, basis_method: str = "auto",
                  velocity_weight: float = 1.0, component_weight: float = 0.1,
                  seed: int = 0, backend: str = "mpi"):
         self.n_components = n_components
         self.energy = energy
         self.k_steps = k_steps
+        self.state = state
         self.hidden = hidden
         self.depth = depth
         self.activation = activation
         self.lr = lr
+        self.unroll_lr = unroll_lr
         self.weight_decay = weight_decay
         self.batch_size = batch_size
         self.epochs = epochs
         self.unroll = unroll
         self.unroll_epochs = unroll_epochs
         self.noise = noise
+        self.clip = clip
         self.sample_stride = sample_stride
         self.basis_stride = basis_stride
         self.basis_method = basis_method
@@ -105,10 +122,10 @@ class SubspaceModel:
         self.seed = seed
         self.backend = backend
 
-    _PARAMS = ("n_components", "energy", "k_steps", "hidden", "depth", "activation", "lr",
-               "weight_decay", "batch_size", "epochs", "unroll", "unroll_epochs", "noise",
-               "sample_stride", "basis_stride", "basis_method", "velocity_weight",
-               "component_weight", "seed", "backend")
+    _PARAMS = ("n_components", "energy", "k_steps", "state", "hidden", "depth", "activation",
+               "lr", "unroll_lr", "weight_decay", "batch_size", "epochs", "unroll",
+               "unroll_epochs", "noise", "clip", "sample_stride", "basis_stride",
+               "basis_method", "velocity_weight", "component_weight", "seed", "backend")
 
     def get_params(self) -> dict:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -127,6 +144,8 @@ class SubspaceModel:
                 f"divides {K}")
         if self.n_components is None and self.energy is None:
             self.energy = 0.9999
+        if self.state not in STATES:
+            raise ValueError(f"subspace: state must be one of {STATES}, got {self.state!r}")
         for name in ("hidden", "batch_size", "unroll", "sample_stride", "basis_stride"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"subspace: {name} must be >= 1, got {getattr(self, name)!r}")
@@ -135,9 +154,10 @@ class SubspaceModel:
                 raise ValueError(f"subspace: {name} must be >= 0, got {getattr(self, name)!r}")
         if int(self.epochs) + int(self.unroll_epochs) < 1:
             raise ValueError("subspace: epochs + unroll_epochs must be >= 1")
-        if not self.lr > 0 or self.noise < 0:
-            raise ValueError(f"subspace: need lr > 0 and noise >= 0, got {self.lr}, "
-                             f"{self.noise}")
+        if not self.lr > 0 or self.noise < 0 or (self.unroll_lr is not None
+                                                  and not self.unroll_lr > 0):
+            raise ValueError(f"subspace: need lr > 0, unroll_lr > 0 and noise >= 0, got "
+                             f"{self.lr}, {self.unroll_lr}, {self.noise}")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"subspace: activation must be one of {sorted(_ACTIVATIONS)}")
         return K // int(save_every)
@@ -166,13 +186,17 @@ class SubspaceModel:
             f"{self.basis_.energy_of(C):.6f}, fitted on {self.basis_.n_samples_} states")
 
         # ---- reduced trajectories of this rank's scenes
-        train = self._reduce(data, data.train)
-        val = self._reduce(data, data.val)
+        train = self._reduce(data, data.train, k)
+        val = self._reduce(data, data.val, k)
         self._fit_stats(train, k, comm)
         self._fit_dynamics(train, val, k, comm, ckdir, say)
         self.n_features_in_ = int(2 * C + 2 * len(self.time_inputs_) + len(self.constants_))
-        self.n_outputs_ = int(2 * C)
+        self.n_outputs_ = int(self._n_out())
         return self
+
+    def _n_out(self) -> int:
+        C = self.basis_.n_components_
+        return 2 * C if self.state == "velocity" else C
 
     def _fit_basis(self, data, comm, dim, ckdir, say) -> PCABasis:
         params = {"n_components": self.n_components, "energy": self.energy,
@@ -201,36 +225,40 @@ class SubspaceModel:
             write_bytes_atomic(cached, buf.getvalue())
         return basis
 
-    def _reduce(self, data: FamilySplit, indices: list[int]) -> list[dict]:
-        """Reduced trajectories `s = (q, qd)` (float64) with their inputs."""
+    def _reduce(self, data: FamilySplit, indices: list[int], k: int) -> list[dict]:
+        """Reduced trajectories (float64) with their inputs: the state rows `s` (see
+        `state_rows`) and the positions' coordinates `q`."""
         U = self.basis_.components_
         out = []
         for fs in read_trajectories(data.dataset, indices, self.constants_):
             q = self.basis_.transform(fs.x)
             qd = np.asarray(fs.v, dtype=np.float64) @ U.T
-            out.append({"index": fs.index, "s": np.concatenate([q, qd], axis=1),
+            out.append({"index": fs.index, "s": state_rows(self.state, q, qd, k),
                         "exo": fs.exo, "const": fs.const})
         return out
 
+    def _targets(self, s: np.ndarray, k: int) -> np.ndarray:
+        """What the network predicts from frame f (rows f = 0 .. F-1-k): the change of the
+        state over K steps (`velocity`), or the second difference of the positions'
+        coordinates q(f+k) - q(f) - (q(f) - q(f-k)) (`history`)."""
+        if self.state == "velocity":
+            return s[k:] - s[:-k]
+        C = s.shape[1] // 2
+        return (s[k:, :C] - s[:-k, :C]) - s[:-k, C:]
+
     def _fit_stats(self, train: list[dict], k: int, comm) -> None:
-        """Means and standard deviations of states, K-step changes, inputs and constants
+        """Means and standard deviations of states, network targets, inputs and constants
         over all train frames (ordered sums: the same for any rank count)."""
-        C2 = 2 * self.basis_.n_components_
+        C = self.basis_.n_components_
         n_time = train[0]["exo"].shape[1] if train else 0
         n_time = int(n_time if comm is None else max(comm.allgather(n_time)))
         nc = len(self.constants_)
-
-        def rows(key):
-            return [t[key] for t in train]
-
-        S = np.concatenate(rows("s")) if train else np.zeros((0, C2))
-        E = np.concatenate(rows("exo")) if train else np.zeros((0, n_time))
+        S = np.concatenate([t["s"] for t in train]) if train else np.zeros((0, 2 * C))
+        E = np.concatenate([t["exo"] for t in train]) if train else np.zeros((0, n_time))
         Cm = (np.concatenate([np.repeat(t["const"][None], len(t["s"]), 0) for t in train])
               if train else np.zeros((0, nc)))
-        D = (np.concatenate([t["s"][k:] - t["s"][:-k] for t in train if len(t["s"]) > k])
-             if train else np.zeros((0, C2)))
-        if D.size == 0:
-            D = np.zeros((0, C2))
+        D = [self._targets(t["s"], k) for t in train if len(t["s"]) > k]
+        D = np.concatenate(D) if D else np.zeros((0, self._n_out()))
 
         def moments(A):
             def fn(B):
@@ -238,8 +266,7 @@ class SubspaceModel:
             n, s1, s2 = ordered_sum(comm, (A,), fn, block=4096)
             n = max(float(n[0]), 1.0)
             mu = s1 / n
-            var = np.maximum(s2 / n - mu * mu, 0.0)
-            return mu, np.sqrt(var)
+            return mu, np.sqrt(np.maximum(s2 / n - mu * mu, 0.0))
 
         self.s_mean_, self.s_std_ = moments(S)
         self.d_mean_, self.d_std_ = moments(D)
@@ -255,17 +282,19 @@ class SubspaceModel:
             a = getattr(self, name)  # a coordinate that does not vary is not rescaled
             floor = 1e-9 * float(a.max()) if a.size and a.max() > 0 else 0.0
             a[a <= floor] = 1.0
-        C = C2 // 2
-        # loss weights on the standardised state error: positions in metres, velocities
-        # scaled to the positions' size, plus a share of the per-component error
-        vq = self.s_std_[:C] ** 2
-        vv = self.s_std_[C:] ** 2
-        dq = max(float((self.d_std_[:C] ** 2).sum()), 1e-300)
-        dv = max(float((self.d_std_[C:] ** 2).sum()), 1e-300)
+        # loss weights on the standardised state error: positions in metres, the second
+        # half (velocities or K-step differences) scaled to the positions' size, plus a share
+        # of the per-component error
+        Sd = np.concatenate([t["s"][k:] - t["s"][:-k] for t in train if len(t["s"]) > k]) \
+            if train else np.zeros((0, 2 * C))
+        _, sd_std = moments(Sd)
+        vq, vv = self.s_std_[:C] ** 2, self.s_std_[C:] ** 2
+        dq = max(float((sd_std[:C] ** 2).sum()), 1e-300)
+        dv = max(float((sd_std[C:] ** 2).sum()), 1e-300)
         phys = np.concatenate([vq / dq, float(self.velocity_weight) * vv / dv])
         phys /= phys.sum()
         a = float(self.component_weight)
-        self.loss_weights_ = (1.0 - a) * phys + a * np.full(C2, 1.0 / C2)
+        self.loss_weights_ = (1.0 - a) * phys + a * np.full(2 * C, 1.0 / (2 * C))
 
     # ---------------------------------------------------------------- tensors for training
     def _tensors(self, scenes: list[dict]) -> dict:
@@ -286,16 +315,29 @@ class SubspaceModel:
                 "c": torch.from_numpy(c.astype(np.float32)), "starts": starts,
                 "frames": frames}
 
-    def _torch_consts(self) -> dict:
-        return {"a": torch.from_numpy((self.d_std_ / self.s_std_).astype(np.float32)),
-                "b": torch.from_numpy((self.d_mean_ / self.s_std_).astype(np.float32)),
-                "w": torch.from_numpy(self.loss_weights_.astype(np.float32))}
+    def _step_consts(self) -> dict:
+        """float32 constants of one model step in standardised state space (see `_advance`)."""
+        C = self.basis_.n_components_
+        f = np.float32
+        if self.state == "velocity":
+            return {"a": (self.d_std_ / self.s_std_).astype(f),
+                    "b": (self.d_mean_ / self.s_std_).astype(f)}
+        return {"sd": self.s_std_[C:].astype(f), "md": self.s_mean_[C:].astype(f),
+                "se": self.d_std_.astype(f), "me": self.d_mean_.astype(f),
+                "iq": (1.0 / self.s_std_[:C]).astype(f), "id": (1.0 / self.s_std_[C:]).astype(f)}
 
-    @staticmethod
-    def _advance(net, z, e0, e1, c, tc):
-        """One model step in standardised state space (torch)."""
+    def _advance(self, net, z, e0, e1, c, tc):
+        """One model step in standardised state space (torch, batched).
+
+        velocity: z' = z + out a + b (the state's change, de-standardised).
+        history: with d = q(t) - q(t - K dt) and the predicted second difference e,
+        q(t + K dt) = q(t) + d + e and the new difference is d + e."""
         out = net(torch.cat([z, e0, e1, c], dim=1))
-        return z + out * tc["a"] + tc["b"]
+        if self.state == "velocity":
+            return z + out * tc["a"] + tc["b"]
+        C = out.shape[1]
+        step = z[:, C:] * tc["sd"] + tc["md"] + out * tc["se"] + tc["me"]
+        return torch.cat([z[:, :C] + step * tc["iq"], (step - tc["md"]) * tc["id"]], dim=1)
 
     def _windows(self, T: dict, k: int, window: int, offset: int) -> np.ndarray:
         """Start rows (in T's stacked frames) of every window: starts every `sample_stride`
@@ -308,30 +350,49 @@ class SubspaceModel:
                 rows.append(s0 + np.arange(offset % st, last + 1, st))
         return np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, np.int64)
 
+    def schedule(self, epoch: int) -> tuple[int, float, int, int]:
+        """(window, base lr, epoch within the phase, epochs of the phase) of an epoch.
+
+        Phase 1: one-step windows at `lr`. Phase 2 (the unroll epochs) at `unroll_lr`
+        (default lr / 4): windows double from 2 up to `unroll` in equal stages, so the model
+        first learns to correct a short drift (a long window at once wrecked a good one-step
+        model: val error 2% -> 10% in one epoch)."""
+        E1, E2 = int(self.epochs), int(self.unroll_epochs)
+        if epoch < E1:
+            return 1, float(self.lr), epoch, E1
+        windows, w = [], 2
+        while w < int(self.unroll):
+            windows.append(w)
+            w *= 2
+        windows.append(int(self.unroll))
+        e = epoch - E1
+        stage = min(len(windows) - 1, e * len(windows) // max(E2, 1))
+        lr = float(self.unroll_lr) if self.unroll_lr is not None else float(self.lr) / 4
+        return windows[stage], lr, e, E2
+
     def _fit_dynamics(self, train, val, k, comm, ckdir, say) -> None:
         C2 = 2 * self.basis_.n_components_
         n_in = C2 + 2 * len(self.time_inputs_) + len(self.constants_)
         torch.manual_seed(int(self.seed))
-        net = build_net(n_in, C2, self.hidden, self.depth, self.activation)
-        with torch.no_grad():  # start near the identity map: small last layer
-            last = net[-1]
-            last.weight.mul_(0.1)
-            last.bias.zero_()
+        net = build_net(n_in, self._n_out(), self.hidden, self.depth, self.activation)
+        with torch.no_grad():  # start near the "mean change" map: small last layer
+            net[-1].weight.mul_(0.1)
+            net[-1].bias.zero_()
         params = list(net.parameters())
         for p in params:
             p.grad = torch.zeros_like(p)
         opt = torch.optim.AdamW(params, lr=float(self.lr), weight_decay=float(self.weight_decay))
         T, V = self._tensors(train), self._tensors(val)
-        tc = self._torch_consts()
-        n_val = 0 if comm is None else comm.allreduce(len(val))
-        n_val = len(val) if comm is None else n_val
-        fingerprint = self._fingerprint(n_in, C2)
+        tc = {key: torch.from_numpy(v) for key, v in self._step_consts().items()}
+        tc["w"] = torch.from_numpy(self.loss_weights_.astype(np.float32))
+        n_val = len(val) if comm is None else comm.allreduce(len(val))
+        fingerprint = self._fingerprint(n_in, self._n_out())
         ckpt = None if ckdir is None else ckdir / CHECKPOINT_NAME
         from learn.mlp import _read_checkpoint, _write_checkpoint
 
         history: list[dict] = []
-        start = 0
-        best = (math.inf, -1, None)
+        start, best = 0, (math.inf, -1, None)
+        total = int(self.epochs) + int(self.unroll_epochs)
         reducer = _Reducer(comm, self.backend)
         try:
             state = _read_checkpoint(ckpt, comm)
@@ -344,67 +405,25 @@ class SubspaceModel:
                 opt.load_state_dict(state["optimizer"])
                 start = int(state["epoch"]) + 1
                 history = json.loads(state["history"])
-                best = (float(state["best_score"]), int(state["best_epoch"]),
-                        state["best_model"] if int(state["best_epoch"]) >= 0 else None)
+                if int(state["best_epoch"]) >= 0:
+                    best = (float(state["best_score"]), int(state["best_epoch"]),
+                            state["best_model"])
             with torch.no_grad():  # identical start on every rank
                 flat = reducer.broadcast_(_flat([p.data for p in params]))
                 _unflat_(flat, [p.data for p in params])
-            total = int(self.epochs) + int(self.unroll_epochs)
-            B = int(self.batch_size)
             for epoch in range(start, total):
-                phase1 = epoch < int(self.epochs)
-                window = 1 if phase1 else int(self.unroll)
-                e_in = epoch if phase1 else epoch - int(self.epochs)
-                n_ep = int(self.epochs) if phase1 else int(self.unroll_epochs)
-                rows = self._windows(T, k, window, epoch)
-                counts = [len(rows)] if comm is None else comm.allgather(len(rows))
-                rank = 0 if comm is None else comm.Get_rank()
-                n_tot, off = int(sum(counts)), int(sum(counts[:rank]))
-                if n_tot == 0:
-                    raise ValueError(f"subspace: no training window of {window} model steps "
-                                     f"of K = {self.k_steps} fits in the train trajectories")
-                perm = np.random.default_rng([int(self.seed), epoch]).permutation(n_tot)
-                steps = math.ceil(n_tot / B)
-                loss_sum = 0.0
-                net.train()
-                for s in range(steps):
-                    gb = perm[s * B:(s + 1) * B]
-                    mine = (gb >= off) & (gb < off + len(rows))
-                    noise = np.random.default_rng([int(self.seed), epoch, s, 7]).standard_normal(
-                        (gb.size, C2)).astype(np.float32)[mine] * np.float32(self.noise)
-                    r0 = torch.from_numpy(rows[gb[mine] - off])
-                    opt.zero_grad(set_to_none=False)
-                    lsum = torch.zeros(())
-                    if r0.numel():
-                        z = T["z"][r0] + torch.from_numpy(noise)
-                        c = T["c"][r0]
-                        for j in range(window):
-                            z = self._advance(net, z, T["e"][r0 + j * k], T["e"][r0 + (j + 1) * k],
-                                              c, tc)
-                            err = z - T["z"][r0 + (j + 1) * k]
-                            lsum = lsum + (err * err * tc["w"]).sum()
-                        (lsum / (gb.size * window)).backward()
-                    flat = reducer.sum_(_flat([p.grad for p in params]
-                                              + [lsum.detach().reshape(1)]))
-                    _unflat_(flat[:-1], [p.grad for p in params])
-                    loss_sum += float(flat[-1])
-                    lr = float(self.lr) * 0.5 * (1.0 + math.cos(math.pi * (e_in * steps + s)
-                                                               / max(n_ep * steps, 1)))
-                    for g in opt.param_groups:
-                        g["lr"] = lr
-                    opt.step()
-                net.eval()
-                rec = {"epoch": epoch, "window": window, "train_loss": loss_sum / (n_tot * window)}
+                window = self.schedule(epoch)[0]
+                loss = self._epoch(net, opt, params, reducer, T, k, epoch, tc, comm)
+                rec = {"epoch": epoch, "window": window, "train_loss": loss}
                 if n_val:
-                    vm = self._val_error(net, V, k, tc, comm)
-                    rec.update(vm)
-                    score = vm["val_rel_rmse_mean"]
-                    if score < best[0]:
-                        best = (score, epoch, copy.deepcopy(net.state_dict()))
+                    rec.update(self._val_error(net, V, k, tc, comm))
+                    if rec["val_rel_rmse_mean"] < best[0]:
+                        best = (rec["val_rel_rmse_mean"], epoch,
+                                copy.deepcopy(net.state_dict()))
                 history.append(rec)
                 say("  epoch {}/{} (window {}): train loss {:.4g}{}".format(
-                    epoch + 1, total, window, rec["train_loss"],
-                    f", val rel_rmse mean {rec['val_rel_rmse_mean']:.4g} at 1k "
+                    epoch + 1, total, window, loss,
+                    f", val rel_rmse mean {rec['val_rel_rmse_mean']:.4g}, at 1k "
                     f"{rec['val_rel_rmse_1000']:.4g}" if n_val else ""))
                 if ckpt is not None:
                     _write_checkpoint(ckpt, comm, {
@@ -423,30 +442,82 @@ class SubspaceModel:
         self.history_ = history
         self._export()
 
+    def _epoch(self, net, opt, params, reducer, T, k, epoch, tc, comm) -> float:
+        """One epoch over the windows of this epoch's offset; returns the mean loss per
+        window step. Global batch b holds the same windows for any rank count; each rank
+        sums its windows' loss, gradients are summed over ranks, clipped by their global
+        norm, and every rank takes the same step."""
+        window, lr0, e_in, n_ep = self.schedule(epoch)
+        rows = self._windows(T, k, window, epoch)
+        counts = [len(rows)] if comm is None else comm.allgather(len(rows))
+        rank = 0 if comm is None else comm.Get_rank()
+        n_tot, off = int(sum(counts)), int(sum(counts[:rank]))
+        if n_tot == 0:
+            raise ValueError(f"subspace: no training window of {window} model steps of "
+                             f"K = {self.k_steps} fits in the train trajectories")
+        C2 = 2 * self.basis_.n_components_
+        perm = np.random.default_rng([int(self.seed), epoch]).permutation(n_tot)
+        B = int(self.batch_size)
+        steps = math.ceil(n_tot / B)
+        loss_sum = 0.0
+        net.train()
+        for s in range(steps):
+            gb = perm[s * B:(s + 1) * B]
+            mine = (gb >= off) & (gb < off + len(rows))
+            noise = np.random.default_rng([int(self.seed), epoch, s, 7]).standard_normal(
+                (gb.size, C2)).astype(np.float32)[mine] * np.float32(self.noise)
+            r0 = torch.from_numpy(rows[gb[mine] - off])
+            opt.zero_grad(set_to_none=False)
+            lsum = torch.zeros(())
+            if r0.numel():
+                z = T["z"][r0] + torch.from_numpy(noise)
+                c = T["c"][r0]
+                for j in range(window):
+                    z = self._advance(net, z, T["e"][r0 + j * k], T["e"][r0 + (j + 1) * k], c,
+                                      tc)
+                    err = z - T["z"][r0 + (j + 1) * k]
+                    lsum = lsum + (err * err * tc["w"]).sum()
+                (lsum / (gb.size * window)).backward()
+            flat = reducer.sum_(_flat([p.grad for p in params] + [lsum.detach().reshape(1)]))
+            _unflat_(flat[:-1], [p.grad for p in params])
+            loss_sum += float(flat[-1])
+            if self.clip and self.clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, float(self.clip))
+            lr = lr0 * 0.5 * (1.0 + math.cos(math.pi * (e_in * steps + s) / max(n_ep * steps, 1)))
+            for g in opt.param_groups:
+                g["lr"] = lr
+            opt.step()
+        net.eval()
+        return loss_sum / (n_tot * window)
+
     def _val_error(self, net, V: dict, k: int, tc: dict, comm) -> dict:
         """Reduced-space rollouts of the val scenes over their stored horizon (from frame 0):
         mean over scenes of the position error's rel_rmse over every model step, and at the
-        step nearest 1,000 (truncation not included)."""
+        step nearest 1,000 (truncation not included). All val scenes of a rank step as one
+        batch (scenes of a family share their horizon; shorter ones stop early)."""
         C = self.basis_.n_components_
         scale = torch.from_numpy(self.s_std_[:C].astype(np.float32))
         norm = math.sqrt(self.n_free_) * self.width_
         at = max(1, round(1000 / (k * self.save_every_)))
         tot = np.zeros(3)
-        with torch.no_grad():
-            for s0, F in zip(V["starts"], V["frames"], strict=True):
-                n_steps = (F - 1) // k
-                if n_steps < 1:
-                    continue
-                z = V["z"][s0:s0 + 1]
-                c = V["c"][s0:s0 + 1]
-                errs = []
-                for j in range(n_steps):
-                    z = self._advance(net, z, V["e"][s0 + j * k:s0 + j * k + 1],
-                                      V["e"][s0 + (j + 1) * k:s0 + (j + 1) * k + 1], c, tc)
-                    d = (z[0, :C] - V["z"][s0 + (j + 1) * k, :C]) * scale
-                    errs.append(float(torch.sqrt((d * d).sum())) / norm)
-                errs = np.nan_to_num(np.array(errs), nan=1e9, posinf=1e9)
-                tot += [1.0, errs.mean(), errs[min(at, n_steps) - 1]]
+        n_steps = [(F - 1) // k for F in V["frames"]]
+        live = [i for i, n in enumerate(n_steps) if n >= 1]
+        if live:
+            s0 = torch.tensor([V["starts"][i] for i in live])
+            horizon = np.array([n_steps[i] for i in live])
+            errs = np.full((len(live), int(horizon.max())), np.nan)
+            with torch.no_grad():
+                z, c = V["z"][s0], V["c"][s0]
+                for j in range(int(horizon.max())):
+                    ok = torch.from_numpy(horizon > j)
+                    rj = torch.where(ok, s0 + (j + 1) * k, s0)
+                    z = self._advance(net, z, V["e"][torch.where(ok, s0 + j * k, s0)],
+                                      V["e"][rj], c, tc)
+                    d = (z[:, :C] - V["z"][rj, :C]) * scale
+                    errs[:, j] = torch.sqrt((d * d).sum(1)).numpy() / norm
+            for i, n in enumerate(horizon):
+                e = np.nan_to_num(errs[i, :n], nan=1e9, posinf=1e9)
+                tot += [1.0, float(e.mean()), float(e[min(at, n) - 1])]
         if comm is not None and comm.Get_size() > 1:
             tot = ordered_sum(comm, (tot[None],), lambda b: (b.sum(0),), block=1)[0]
         n = max(tot[0], 1.0)
@@ -470,13 +541,13 @@ class SubspaceModel:
         self._act = _np_act(self.activation)
         C = self.basis_.n_components_
         U = self.basis_.components_
-        self._a = (self.d_std_ / self.s_std_)
-        self._b = (self.d_mean_ / self.s_std_)
-        # decode straight from the standardised state: x = x0 + z_q @ Uq, v = v0 + z_v @ Uv
+        self._sc = {key: v.astype(np.float64) for key, v in self._step_consts().items()}
+        # decode straight from the standardised state: x = x0 + z_q @ Uq, v = v0 + z_2 @ Uv
         self._Uq = (self.s_std_[:C, None] * U).astype(np.float32)
-        self._Uv = (self.s_std_[C:, None] * U).astype(np.float32)
         self._x0 = (self.basis_.mean_ + self.s_mean_[:C] @ U).astype(np.float32)
-        self._v0 = (self.s_mean_[C:] @ U).astype(np.float32)
+        scale = 1.0 if self.state == "velocity" else 1.0 / (int(self.k_steps) * self.dt_)
+        self._Uv = (scale * self.s_std_[C:, None] * U).astype(np.float32)
+        self._v0 = (scale * self.s_mean_[C:] @ U).astype(np.float32)
 
     @property
     def n_components_(self) -> int:
@@ -492,14 +563,21 @@ class SubspaceModel:
                 "hidden": int(self.hidden), "depth": int(self.depth),
                 "parameters": self.n_parameters(),
                 "basis_numbers": int(self.basis_.components_.size),
-                "state_dim": 2 * self.n_components_}
+                "state_dim": 2 * self.n_components_, "state": self.state}
 
-    def encode(self, x_rel: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
-        """Standardised reduced state `z` (float64) of one pin-frame state `(D,)`."""
+    def encode(self, x_rel: np.ndarray, v_rel: np.ndarray, x_prev: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Standardised reduced state `z` (float64) of one pin-frame state `(D,)`; the
+        `history` state also takes the positions K steps earlier (`x_prev`; None: the cloth
+        was at rest there, as before a scene's first frame)."""
         U = self.basis_.components_
-        s = np.concatenate([(np.asarray(x_rel, np.float64) - self.basis_.mean_) @ U.T,
-                            np.asarray(v_rel, np.float64) @ U.T])
-        return (s - self.s_mean_) / self.s_std_
+        q = (np.asarray(x_rel, np.float64) - self.basis_.mean_) @ U.T
+        if self.state == "velocity":
+            second = np.asarray(v_rel, np.float64) @ U.T
+        else:
+            qp = q if x_prev is None else (np.asarray(x_prev, np.float64) - self.basis_.mean_) @ U.T
+            second = q - qp
+        return (np.concatenate([q, second]) - self.s_mean_) / self.s_std_
 
     def standard_inputs(self, exo: np.ndarray) -> np.ndarray:
         """The used time inputs of `learn.family.SceneInputs.at`, standardised, float32."""
@@ -520,9 +598,15 @@ class SubspaceModel:
         return h
 
     def step(self, z: np.ndarray, e0: np.ndarray, e1: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """z(t + K dt) from z(t), standardised inputs at both ends and constants."""
+        """z(t + K dt) from z(t), standardised inputs at both ends and constants (the numpy
+        twin of `_advance`)."""
         out = self.net_out(np.concatenate([z.astype(np.float32), e0, e1, c]))
-        return z + out * self._a + self._b
+        k = self._sc
+        if self.state == "velocity":
+            return z + out * k["a"] + k["b"]
+        C = out.shape[0]
+        step = z[C:] * k["sd"] + k["md"] + out * k["se"] + k["me"]
+        return np.concatenate([z[:C] + step * k["iq"], (step - k["md"]) * k["id"]])
 
     def decode(self, z: np.ndarray) -> np.ndarray:
         """Free-vertex positions `(D,)` float32, pin frame, of a standardised state."""
@@ -530,6 +614,8 @@ class SubspaceModel:
         return z[:C].astype(np.float32) @ self._Uq + self._x0
 
     def decode_velocity(self, z: np.ndarray) -> np.ndarray:
+        """Free-vertex velocities `(D,)` float32, pin frame: the projected velocities, or the
+        last K steps' mean velocity (`history`)."""
         C = self.basis_.n_components_
         return z[C:].astype(np.float32) @ self._Uv + self._v0
 
@@ -575,10 +661,10 @@ class SubspaceModel:
         C2 = 2 * est.basis_.n_components_
         est.constants_ = list(meta.get("constants", []))
         n_in = C2 + 2 * len(est.time_inputs_) + len(est.constants_)
-        if n_in != int(n_features) or C2 != int(n_outputs):
-            raise ValueError(f"subspace weights: {n_in} inputs / {C2} outputs, model.json "
-                             f"records {n_features} / {n_outputs}")
-        net = build_net(n_in, C2, est.hidden, est.depth, est.activation)
+        if n_in != int(n_features) or est._n_out() != int(n_outputs):
+            raise ValueError(f"subspace weights: {n_in} inputs / {est._n_out()} outputs, "
+                             f"model.json records {n_features} / {n_outputs}")
+        net = build_net(n_in, est._n_out(), est.hidden, est.depth, est.activation)
         net.load_state_dict({k[4:]: v for k, v in state.items() if k.startswith("net.")},
                             strict=True)
         net.eval()

@@ -93,12 +93,18 @@ class BoundScene:
     def exo(self, t: float) -> np.ndarray:
         return self.est.standard_inputs(self.inputs.at(t))
 
-    def encode(self, x: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
-        """Standardised reduced state of a full state `(V, 3)` at time t."""
+    def encode(self, x: np.ndarray, v: np.ndarray, t: float, x_prev: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Standardised reduced state of a full state `(V, 3)` at time t (`x_prev`: the
+        positions K steps earlier, for the `history` state; None: at rest)."""
         s, sd = self.inputs.handle(t)
         xr = np.asarray(x, np.float64)[self.free] - s * self.inputs.axis
         vr = np.asarray(v, np.float64)[self.free] - sd * self.inputs.axis
-        return self.est.encode(xr.reshape(-1), vr.reshape(-1))
+        xp = None
+        if x_prev is not None:
+            sp, _ = self.inputs.handle(t - self.K * self.scene.dt)
+            xp = (np.asarray(x_prev, np.float64)[self.free] - sp * self.inputs.axis).reshape(-1)
+        return self.est.encode(xr.reshape(-1), vr.reshape(-1), xp)
 
     def step(self, z: np.ndarray, t: float) -> np.ndarray:
         """One network evaluation: the reduced state K steps after time t."""
@@ -220,7 +226,13 @@ def rollout_subspace(model: SubspaceRollout, scene_data, start_frame: int = 0,
     n_frame = evals = timed = n = 0
     shard_diff = 0.0
     stop = None
-    z = b.encode(x, v, s0 * dt)
+    x_prev = None  # the history state's positions K steps before the start
+    if model.est.state == "history" and s0 > 0:
+        # before step 0 the cloth rests at its start state, so a start within the first K
+        # steps looks back to step 0
+        back = max(start_frame - K // scene.save_every, 0)
+        x_prev = start_state(scene, scene_data, back, exact_start)[0]
+    z = b.encode(x, v, s0 * dt, x_prev)
     n_models = math.ceil(n_steps / K)
     j = 0  # model steps taken
     while j < n_models and stop is None:
@@ -307,6 +319,48 @@ def rollout_subspace(model: SubspaceRollout, scene_data, start_frame: int = 0,
         model_evals=evals, dt=dt, boundary_layers=0, exact_start=exact_start, pinned=b.pinned,
         timed_steps=timed, eval_seconds=cpu_eval, key_decode_seconds=cpu_key,
         frame_decode_seconds=cpu_frame, frame_decodes=n_frame)
+
+
+def time_model(model: SubspaceRollout, scene_data, n_steps: int = 20000, repeats: int = 3
+               ) -> dict:
+    """The model's cost measured like `metrics.physics_cost` measures the physics': the
+    model's own loop (one evaluation and one decode per K steps) over `n_steps` from the
+    scene's start state, best of `repeats` after a warm-up, no checks in the loop; plus the
+    time of one interpolated frame decode (what a viewer pays per displayed frame).
+    Returns CPU s per simulated s: `cost` (a decode per K steps), `cost_60fps`."""
+    scene = scene_data.scene
+    model.check_scene(scene)
+    b = BoundScene(model.est, scene)
+    phys = Physics(scene)
+    x, v = start_state(scene, scene_data, 0, True)
+    _warm_up(b, phys, x, v, 0.0)
+    K, dt = b.K, scene.dt
+    n_models = max(1, n_steps // K)
+    z0 = b.encode(x, v, 0.0)
+    best_loop, best_frame = math.inf, math.inf
+    with np.errstate(all="ignore"):
+        for _ in range(max(1, repeats)):
+            z = z0
+            c0 = time.process_time()
+            for q in range(n_models):
+                z = b.step(z, q * K * dt)
+                b.positions(z, (q + 1) * K)
+            best_loop = min(best_loop, time.process_time() - c0)
+            za, zb = z0, b.step(z0, 0.0)
+            nf = min(n_models * K, 4000)
+            c0 = time.process_time()
+            for n in range(1, nf + 1):
+                r = (n % K) / K
+                b.positions(za + r * (zb - za), n)
+            best_frame = min(best_frame, (time.process_time() - c0) / nf)
+    sim = n_models * K * dt
+    c0 = time.process_time()
+    for q in range(min(n_models, 2000)):
+        z = b.step(z, q * K * dt)
+    evals = (time.process_time() - c0) / min(n_models, 2000)
+    return {"steps": n_models * K, "k_steps": K, "cost": best_loop / sim,
+            "eval_us": 1e6 * evals, "frame_decode_us": 1e6 * best_frame,
+            "cost_60fps": (n_models * evals + VIEW_FPS * sim * best_frame) / sim}
 
 
 # ------------------------------------------------------------------------ energy, long run

@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: subspace option -> SubspaceModel parameter; the mlp options below are shared with it
 _SUBSPACE = {"components": "n_components", "energy": "energy", "k_steps": "k_steps",
-             "unroll": "unroll", "unroll_epochs": "unroll_epochs", "state_noise": "noise",
+             "state": "state", "unroll": "unroll", "unroll_epochs": "unroll_epochs",
+             "unroll_lr": "unroll_lr", "clip": "clip", "state_noise": "noise",
              "sample_stride": "sample_stride", "basis_stride": "basis_stride",
              "basis_method": "basis_method", "velocity_weight": "velocity_weight",
              "component_weight": "component_weight"}
@@ -72,9 +73,16 @@ def add_subspace_args(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--k-steps", type=int, metavar="K",
                    help="solver steps per network evaluation; a multiple of the dataset's "
                         "save_every (50)")
+    g.add_argument("--state", choices=["velocity", "history"],
+                   help="the reduced state's second half: velocities projected on the basis, "
+                        "or the positions' change over the last K steps (velocity)")
     g.add_argument("--unroll", type=int, metavar="W",
-                   help="model steps per training window after the one-step epochs (4)")
+                   help="longest window of unrolled model steps; windows double from 2 up to "
+                        "it over the unroll epochs (8)")
     g.add_argument("--unroll-epochs", type=int, help="epochs of unrolled windows (20)")
+    g.add_argument("--unroll-lr", type=float, help="learning rate of the unroll epochs "
+                   "(default --lr / 4)")
+    g.add_argument("--clip", type=float, help="clip the gradient's global norm (1; 0: off)")
     g.add_argument("--state-noise", type=float, metavar="SIGMA",
                    help="noise on each window's start state, x each reduced coordinate's std "
                         "(0.01)")

@@ -191,7 +191,7 @@ def test_save_load_round_trips_exactly(trained, tmp_path):
     cap = trained.meta["capacity"]
     assert cap == {"components": 12, "k_steps": 10, "hidden": 32, "depth": 2,
                    "parameters": est.n_parameters(), "basis_numbers": 12 * 3 * 47,
-                   "state_dim": 24}
+                   "state_dim": 24, "state": "velocity"}
 
 
 def swatch(capsys, *argv: str) -> tuple[int, str]:
