@@ -600,7 +600,11 @@ class SubspaceModel:
     def step(self, z: np.ndarray, e0: np.ndarray, e1: np.ndarray, c: np.ndarray) -> np.ndarray:
         """z(t + K dt) from z(t), standardised inputs at both ends and constants (the numpy
         twin of `_advance`)."""
-        out = self.net_out(np.concatenate([z.astype(np.float32), e0, e1, c]))
+        return self.advance_out(z, self.net_out(np.concatenate([z.astype(np.float32), e0, e1,
+                                                                c])))
+
+    def advance_out(self, z: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """The new state from the network's output (float64 state, float32 output)."""
         k = self._sc
         if self.state == "velocity":
             return z + out * k["a"] + k["b"]

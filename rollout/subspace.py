@@ -76,19 +76,37 @@ class SubspaceRolloutResult(RolloutResult):
 
 
 class BoundScene:
-    """A subspace model bound to one scene: its inputs, pins and decode, all precomputed."""
+    """A subspace model bound to one scene: its inputs, pins and decode, all precomputed.
+
+    The decode matrices are laid out over every vertex (zero columns at the pins), so a decode
+    is one float32 matrix-vector product into the whole cloth; the few pinned vertices are
+    then set in float64 from their script. (Scattering into the free vertices by a boolean
+    mask cost 28 us a decode at 32x32, twice the product itself.)"""
 
     def __init__(self, est, scene):
         self.est = est
         self.scene = scene
         self.pinned = cloth.pinned_mask(scene)
         self.free = ~self.pinned
+        self.pin_idx = np.nonzero(self.pinned)[0]
         self.inputs = SceneInputs(scene, est.constants_)
         self.c = est.standard_constants(self.inputs.constants)
-        x0 = cloth.initial_positions(scene)
-        self.anchor = x0[self.pinned]
+        self.anchor = cloth.initial_positions(scene)[self.pinned]
         self.K = int(est.k_steps)
         self.V = scene.rows * scene.cols
+        self.C = est.n_components_
+        cols = np.nonzero(np.repeat(self.free, 3))[0]
+        self.Uq = np.zeros((self.C, 3 * self.V), np.float32)
+        self.Uv = np.zeros((self.C, 3 * self.V), np.float32)
+        self.x0 = np.zeros(3 * self.V, np.float32)
+        self.v0 = np.zeros(3 * self.V, np.float32)
+        self.Uq[:, cols], self.Uv[:, cols] = est._Uq, est._Uv
+        self.x0[cols], self.v0[cols] = est._x0, est._v0
+        n_t = len(est.time_inputs_)
+        self._inp = np.zeros(2 * self.C + 2 * n_t + len(self.c), np.float32)
+        self._inp[2 * self.C + 2 * n_t:] = self.c
+        self._e = slice(2 * self.C, 2 * self.C + n_t)
+        self._e1 = slice(2 * self.C + n_t, 2 * self.C + 2 * n_t)
 
     def exo(self, t: float) -> np.ndarray:
         return self.est.standard_inputs(self.inputs.at(t))
@@ -107,9 +125,13 @@ class BoundScene:
         return self.est.encode(xr.reshape(-1), vr.reshape(-1), xp)
 
     def step(self, z: np.ndarray, t: float) -> np.ndarray:
-        """One network evaluation: the reduced state K steps after time t."""
-        K_dt = self.K * self.scene.dt
-        return self.est.step(z, self.exo(t), self.exo(t + K_dt), self.c)
+        """One network evaluation: the reduced state K steps after time t (the same numbers
+        as `est.step(z, exo(t), exo(t + K dt), c)`, in a preallocated input vector)."""
+        inp = self._inp
+        inp[:2 * self.C] = z
+        inp[self._e] = self.exo(t)
+        inp[self._e1] = self.exo(t + self.K * self.scene.dt)
+        return self.est.advance_out(z, self.est.net_out(inp))
 
     def times(self, step: int) -> tuple[float, float]:
         """(time of the pins, time of the frame) of the state after absolute step `step`: the
@@ -117,29 +139,26 @@ class BoundScene:
         dt = self.scene.dt
         return pin_time(self.scene, (step - 1) * dt) if step > 0 else 0.0, step * dt
 
+    def _full(self, U, base, zpart, shift: float, pin_value) -> np.ndarray:
+        out = (zpart.astype(np.float32) @ U + base).astype(np.float64).reshape(self.V, 3)
+        if shift != 0.0:
+            out += shift * self.inputs.axis
+        out[self.pin_idx] = pin_value
+        return out
+
     def positions(self, z: np.ndarray, step: int) -> np.ndarray:
         """Vertex positions `(V, 3)` float64 after absolute step `step`: free vertices decoded
         (pin frame + the handle offset at the frame's time), pinned ones at their script."""
         t_pins, t_frame = self.times(step)
-        x = np.empty((self.V, 3))
         s, _ = self.inputs.handle(t_frame)
-        x[self.free] = self.est.decode(z).reshape(-1, 3)
-        if s != 0.0:
-            x[self.free] += s * self.inputs.axis
         sp, _ = self.inputs.handle(t_pins)
-        x[self.pinned] = self.anchor + sp * self.inputs.axis
-        return x
+        return self._full(self.Uq, self.x0, z[:self.C], s, self.anchor + sp * self.inputs.axis)
 
     def velocities(self, z: np.ndarray, step: int) -> np.ndarray:
         t_pins, t_frame = self.times(step)
-        v = np.empty((self.V, 3))
         _, sd = self.inputs.handle(t_frame)
-        v[self.free] = self.est.decode_velocity(z).reshape(-1, 3)
-        if sd != 0.0:
-            v[self.free] += sd * self.inputs.axis
         _, sp = self.inputs.handle(t_pins)
-        v[self.pinned] = sp * self.inputs.axis
-        return v
+        return self._full(self.Uv, self.v0, z[self.C:], sd, sp * self.inputs.axis)
 
 
 class SubspaceRollout(RolloutModel):

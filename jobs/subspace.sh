@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# The subspace model's measurements (docs/subspace.md): both scene families end to end.
+#
+#   bash jobs/subspace.sh [OUT]            (default /work/data/wt13; datasets in /work/data)
+#
+# 1. generate family-32 (1,200 scenes) and family-64 (1,100), and held-out scenes of each
+#    from another seed (32 and 24), on 2 ranks;
+# 2. train the base model of each family and the 32x32 capacity sweep (components, K, width,
+#    the state), one rank each (the machine is shared);
+# 3. evaluate every model beside the physics baselines on the held-out scenes
+#    (jobs/subspace.py evaluate), 100,000 steps on every held-out scene beside the truth
+#    (stability) and ten simulated hours on one held-out scene without it (long);
+# 4. print the tables.
+# Every stage resumes: a finished dataset or model directory is kept, the evaluation computes
+# only missing (scene, method) pairs, the stability runs only missing scenes.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-/work/data/wt13}
+DATA=${DATA:-/work/data}
+export OMP_NUM_THREADS=1
+BIN=.venv/bin
+MPI=("$BIN/mpiexec" -n "${RANKS:-2}" "$BIN/python" -m mpi4py -m swatch)
+mkdir -p "$OUT/models"
+
+gen() {  # gen CONFIG DIR [ARGS...]
+  local cfg=$1 dir=$2; shift 2
+  timeout 7200 "${MPI[@]}" generate "$cfg" --out "$dir" --no-progress "$@"
+}
+train() {  # train NAME DATASET ARGS...: skip a model that is complete
+  local name=$1 data=$2; shift 2
+  [ -f "$OUT/models/$name/model.json" ] && return 0
+  echo "== train $name: $*"
+  timeout 14400 "$BIN/python" -m swatch train "$data" --model subspace \
+    --out "$OUT/models/$name" "$@" > "$OUT/models/$name.log" 2>&1
+  tail -2 "$OUT/models/$name.log"
+}
+
+gen jobs/family-32.toml "$DATA/family-32"
+gen jobs/family-32.toml "$DATA/family-32-heldout" --seed 1032 --scenes 32
+gen jobs/family-64.toml "$DATA/family-64"
+gen jobs/family-64.toml "$DATA/family-64-heldout" --seed 1064 --scenes 24
+
+# the recipe shared by every model (docs/subspace.md, "Training")
+RECIPE=(--hidden 256 --depth 3 --epochs 40 --unroll-epochs 30 --unroll 8 --sample-stride 5)
+train s32 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
+train s64 "$DATA/family-64" --components 64 --k-steps 50 --basis-stride 2 "${RECIPE[@]}"
+# capacity sweep on 32x32, one knob at a time around s32
+train s32-c16 "$DATA/family-32" --components 16 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
+train s32-c32 "$DATA/family-32" --components 32 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
+train s32-c128 "$DATA/family-32" --components 128 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
+train s32-k20 "$DATA/family-32" --components 64 --k-steps 20 --basis-stride 4 "${RECIPE[@]}"
+train s32-k100 "$DATA/family-32" --components 64 --k-steps 100 --basis-stride 4 "${RECIPE[@]}"
+train s32-h64 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+  "${RECIPE[@]}" --hidden 64
+train s32-h128 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+  "${RECIPE[@]}" --hidden 128
+
+SWEEP=()
+for m in s32 s32-c16 s32-c32 s32-c128 s32-k20 s32-k100 s32-h64 s32-h128; do
+  SWEEP+=(--model "$m=$OUT/models/$m")
+done
+timeout 14400 "$BIN/python" jobs/subspace.py evaluate --heldout "$DATA/family-32-heldout" \
+  "${SWEEP[@]}" --out "$OUT/eval-32" --coarse 24 16 11 8 6 4
+timeout 14400 "$BIN/python" jobs/subspace.py evaluate --heldout "$DATA/family-64-heldout" \
+  --model "s64=$OUT/models/s64" --out "$OUT/eval-64" --coarse 32 22 16 11 8 6
+timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-32-heldout" \
+  --model "$OUT/models/s32" --steps 100000 --out "$OUT/stability-32.json"
+timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-64-heldout" \
+  --model "$OUT/models/s64" --steps 100000 --out "$OUT/stability-64.json"
+for f in 32 64; do
+  [ -f "$OUT/long-$f.json" ] || timeout 14400 "$BIN/python" jobs/subspace.py long \
+    --heldout "$DATA/family-$f-heldout" --model "$OUT/models/s$f" --scene 0 --hours 10 \
+    --out "$OUT/long-$f.json"
+done
+"$BIN/python" jobs/subspace.py table "$OUT/eval-32"
+"$BIN/python" jobs/subspace.py table "$OUT/eval-64"
