@@ -26,6 +26,7 @@ largest-magnitude entry of each component is positive), so the basis is a functi
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -253,6 +254,31 @@ class PCABasis:
         lam = np.maximum(self.explained_variance_, 1e-300)
         r = np.linalg.norm(CU - U * lam, axis=0) / lam
         return float(r.max())
+
+    def truncated(self, n_components: int | None = None, energy: float | None = None
+                  ) -> PCABasis:
+        """A copy keeping the leading components, by count or by the energy rule (as `fit`
+        would have chosen them from the same eigenvalues)."""
+        if (n_components is None) == (energy is None):
+            raise ValueError("PCA basis: give exactly one of n_components or energy")
+        have = self.n_components_
+        if n_components is not None:
+            n = min(int(n_components), have)
+            if int(n_components) > have and have < len(self.spectrum_):
+                raise ValueError(f"PCA basis: {n_components} components asked, the stored "
+                                 f"basis keeps {have}")
+        else:
+            frac = np.cumsum(self.spectrum_) / self.total_variance_
+            hit = np.nonzero(frac >= float(energy))[0]
+            if hit.size == 0 or int(hit[0]) + 1 > have:
+                raise ValueError(f"PCA basis: energy={energy} needs more than the {have} "
+                                 f"stored components")
+            n = int(hit[0]) + 1
+        out = copy.copy(self)
+        out.n_components, out.energy = n_components, energy
+        out.components_ = self.components_[:n].copy()
+        out.explained_variance_ = self.explained_variance_[:n].copy()
+        return out
 
     # ------------------------------------------------------------------------ use
     @property

@@ -56,6 +56,8 @@ BASIS_CHECKPOINT = "basis.npz"
 #: the reduced state's second half: velocities projected on the basis, or the change of the
 #: positions' coordinates over the last K steps (Holden et al.'s two frames)
 STATES = ("velocity", "history")
+#: components a shared basis cache keeps (models truncate it)
+CACHE_COMPONENTS = 256
 
 
 def state_rows(state: str, q: np.ndarray, qd: np.ndarray, k: int) -> np.ndarray:
@@ -164,9 +166,10 @@ class SubspaceModel:
 
     # ====================================================================== fitting
     def fit(self, data: FamilySplit, comm=None, *, checkpoint_dir: str | Path | None = None,
-            threads: int | None = 1, log: Callable[[str], None] | None = None
-            ) -> SubspaceModel:
-        """Basis from the train scenes' positions, then the dynamics (see the module doc)."""
+            threads: int | None = 1, log: Callable[[str], None] | None = None,
+            basis_cache: str | Path | None = None) -> SubspaceModel:
+        """Basis from the train scenes' positions, then the dynamics (see the module doc).
+        `basis_cache`: a directory where the basis of this data is kept for other models."""
         k = self._check(data.save_every)
         if threads:
             torch.set_num_threads(int(threads))
@@ -180,7 +183,7 @@ class SubspaceModel:
         self.n_free_ = data.n_free
 
         # ---- basis (cached in the checkpoint directory: a rerun after a kill skips it)
-        self.basis_ = self._fit_basis(data, comm, dim, ckdir, say)
+        self.basis_ = self._fit_basis(data, comm, dim, ckdir, basis_cache)
         C = self.basis_.n_components_
         say(f"  basis: {C} components ({self.basis_.method_}), energy "
             f"{self.basis_.energy_of(C):.6f}, fitted on {self.basis_.n_samples_} states")
@@ -198,32 +201,45 @@ class SubspaceModel:
         C = self.basis_.n_components_
         return 2 * C if self.state == "velocity" else C
 
-    def _fit_basis(self, data, comm, dim, ckdir, say) -> PCABasis:
-        params = {"n_components": self.n_components, "energy": self.energy,
-                  "method": self.basis_method, "seed": int(self.seed)}
-        tag = hashlib.sha256(json.dumps([params, self.basis_stride, data.splits["train"],
-                                         str(data.dataset.path.resolve())],
-                                        sort_keys=True).encode()).hexdigest()
-        cached = None if ckdir is None else ckdir / BASIS_CHECKPOINT
-        if cached is not None and cached.is_file():
-            with np.load(cached, allow_pickle=False) as z:
+    def _fit_basis(self, data, comm, dim, ckdir, cache) -> PCABasis:
+        """The PCA basis of the train scenes' positions, kept in a file so that a rerun (the
+        model's checkpoint directory) or other models of the same data (a shared `cache`
+        directory, which keeps the leading `CACHE_COMPONENTS` and truncates per model) do not
+        compute it again. Returns this model's basis."""
+        base = {"method": self.basis_method, "seed": int(self.seed)}
+        if cache is not None:
+            params = {**base, "n_components": min(CACHE_COMPONENTS, dim), "energy": None}
+        else:
+            params = {**base, "n_components": self.n_components, "energy": self.energy}
+        from swatch.atomic import sha256_file
+
+        tag = hashlib.sha256(json.dumps(
+            [params, int(self.basis_stride), data.splits["train"],
+             sha256_file(data.dataset.path / "dataset.json")], sort_keys=True).encode()
+        ).hexdigest()
+        path = (Path(cache) / f"basis-{tag[:16]}.npz" if cache is not None
+                else None if ckdir is None else ckdir / BASIS_CHECKPOINT)
+        basis = None
+        if path is not None and path.is_file():
+            with np.load(path, allow_pickle=False) as z:
                 if str(z["tag"]) == tag:
                     arrays = {k: z[k] for k in z.files if k not in ("tag", "method")}
-                    return PCABasis.from_arrays(params, arrays, str(z["method"]))
-        X = basis_rows(data.dataset, data.train, int(self.basis_stride))
-        if X.shape[0] == 0:
-            X = np.zeros((0, dim), dtype=np.float32)
-        basis = PCABasis(**params).fit(X, comm)
-        del X
-        if cached is not None and (comm is None or comm.Get_rank() == 0):
-            cached.parent.mkdir(parents=True, exist_ok=True)
-            buf = io.BytesIO()
-            np.savez(buf, tag=np.array(tag), method=np.array(basis.method_),
-                     **basis.to_arrays())
-            from swatch.atomic import write_bytes_atomic
+                    basis = PCABasis.from_arrays(params, arrays, str(z["method"]))
+        if basis is None:
+            X = basis_rows(data.dataset, data.train, int(self.basis_stride))
+            if X.shape[0] == 0:
+                X = np.zeros((0, dim), dtype=np.float32)
+            basis = PCABasis(**params).fit(X, comm)
+            del X
+            if path is not None and (comm is None or comm.Get_rank() == 0):
+                buf = io.BytesIO()
+                np.savez(buf, tag=np.array(tag), method=np.array(basis.method_),
+                         **basis.to_arrays())
+                from swatch.atomic import write_bytes_atomic
 
-            write_bytes_atomic(cached, buf.getvalue())
-        return basis
+                write_bytes_atomic(path, buf.getvalue())
+        self.basis_source_ = None if cache is None else str(path)
+        return basis.truncated(self.n_components, self.energy) if cache is not None else basis
 
     def _reduce(self, data: FamilySplit, indices: list[int], k: int) -> list[dict]:
         """Reduced trajectories (float64) with their inputs: the state rows `s` (see
@@ -645,7 +661,9 @@ class SubspaceModel:
                           "energy": self.basis_.energy_of(self.n_components_),
                           "states": int(self.basis_.n_samples_),
                           "residual": float(self.basis_.residual_),
-                          "total_variance": float(self.basis_.total_variance_)},
+                          "total_variance": float(self.basis_.total_variance_),
+                          "stride": int(self.basis_stride),
+                          "cache": getattr(self, "basis_source_", None)},
                 "capacity": self.capacity(), "best_epoch": int(self.best_epoch_)}
 
     @classmethod

@@ -70,7 +70,8 @@ def truncation_report(model: SubspaceModel, dataset: Dataset, scenes: list[int],
 
 def train_subspace(dataset_path: str | Path, out: str | Path, params: dict, comm=None, *,
                    train_scenes: list[int] | None = None, val_scenes: list[int] | None = None,
-                   split_seed: int = 0, threads: int = 1, log=None) -> LoadedModel:
+                   split_seed: int = 0, threads: int = 1, log=None,
+                   basis_cache: str | Path | None = None) -> LoadedModel:
     """Fit a `SubspaceModel` on a family dataset and write the model directory (rank 0);
     returns the model read back from disk on every rank."""
     rank = 0 if comm is None else comm.Get_rank()
@@ -89,7 +90,8 @@ def train_subspace(dataset_path: str | Path, out: str | Path, params: dict, comm
         f"inputs: {', '.join(data.constants) or 'no scene constants'} + wind / handle")
     t_load = time.perf_counter() - t0
     t1 = time.perf_counter()
-    est.fit(data, comm, checkpoint_dir=out / "checkpoint", threads=threads, log=say)
+    est.fit(data, comm, checkpoint_dir=out / "checkpoint", threads=threads, log=say,
+            basis_cache=basis_cache)
     t_fit = time.perf_counter() - t1
     trunc = truncation_report(est, ds, data.val, comm)
     checksum = sha256_file(ds.path / "dataset.json") if rank == 0 else None

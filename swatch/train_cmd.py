@@ -102,6 +102,9 @@ def add_subspace_args(ap: argparse.ArgumentParser) -> None:
                    help="with --train-scenes: the val scenes (default none)")
     g.add_argument("--split-seed", type=int, default=0,
                    help="seed of the split hash (learn.features.split_of; default 0)")
+    g.add_argument("--basis-cache", metavar="DIR",
+                   help="keep the data's basis (256 leading components) in DIR and reuse it "
+                        "for other models of the same data and split")
 
 
 def subspace_params(args: argparse.Namespace) -> dict:
@@ -128,7 +131,7 @@ def train_subspace(args: argparse.Namespace, comm) -> None:
         raise ValueError("--val-scenes needs --train-scenes")
     fit(args.feats, args.out, subspace_params(args), comm, train_scenes=args.train_scenes,
         val_scenes=args.val_scenes if args.train_scenes else None,
-        split_seed=args.split_seed, threads=args.threads)
+        split_seed=args.split_seed, threads=args.threads, basis_cache=args.basis_cache)
 
 
 def train_spring(args: argparse.Namespace, comm) -> None:
@@ -156,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.model == "spring" and args.dagger:
         ap.error("--dagger is for per-vertex models, not the spring law")
     if args.model != "subspace":
-        for flag in list(_SUBSPACE) + ["train_scenes", "val_scenes"]:
+        for flag in list(_SUBSPACE) + ["train_scenes", "val_scenes", "basis_cache"]:
             if getattr(args, flag, None) is not None:
                 ap.error(f"--{flag.replace('_', '-')} is a subspace option, not for --model "
                          f"{args.model}")

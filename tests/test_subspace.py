@@ -131,6 +131,19 @@ def test_subspace_iteration_matches_the_exact_eigenvectors():
     assert en.energy_of(en.n_components_) >= 0.99 > en.energy_of(en.n_components_ - 1)
 
 
+def test_a_shared_basis_truncates_to_the_direct_fit():
+    """`--basis-cache` keeps 256 components and every model truncates them: with the exact
+    method that is the very basis a direct fit of C components gives."""
+    from learn.pca import PCABasis
+
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(300, 40)) * np.geomspace(5, 0.01, 40)
+    full = PCABasis(n_components=30).fit(X)
+    for kw in ({"n_components": 8}, {"energy": 0.99}):
+        assert np.array_equal(full.truncated(**kw).components_,
+                              PCABasis(**kw).fit(X).components_), kw
+
+
 def test_truncation_error_of_held_out_states_falls_with_components(trained):
     rep = trained.meta["metrics"]["truncation_val"]
     assert rep["scenes"] == 2  # the val scenes: states the basis never saw
