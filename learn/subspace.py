@@ -75,8 +75,9 @@ def _np_act(name: str) -> Callable[[np.ndarray], np.ndarray]:
         return lambda h: np.maximum(h, 0.0, out=h)
     if name == "tanh":
         return lambda h: np.tanh(h, out=h)
-    if name == "silu":
-        return lambda h: h / (1.0 + np.exp(-h))
+    if name == "silu":  # x sigmoid(x) through tanh: no overflow for large negative x
+        half = np.float32(0.5)
+        return lambda h: h * (half + half * np.tanh(half * h))
     if name == "gelu":  # torch's exact (erf) GELU
         from math import erf, sqrt
 

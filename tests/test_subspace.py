@@ -101,9 +101,13 @@ def test_swatch_train_on_two_ranks_gives_the_serial_basis(fam, tmp_path):
     """The command itself: rank shares read by `load_family`, the same basis bits."""
     import torch
 
+    from learn.subspace_train import train_subspace
+
     args = ["--model", "subspace", "--components", "8", "--k-steps", "10", "--hidden", "16",
             "--depth", "1", "--epochs", "1", "--unroll-epochs", "1", "--unroll", "2"]
-    run_swatch(0, "train", str(fam.path), "--out", str(tmp_path / "one"), *args, timeout=240)
+    train_subspace(fam.path, tmp_path / "one", {"n_components": 8, "k_steps": 10, "hidden": 16,
+                                                 "depth": 1, "epochs": 1, "unroll_epochs": 1,
+                                                 "unroll": 2}, log=lambda *a: None)
     proc = run_swatch(2, "train", str(fam.path), "--out", str(tmp_path / "two"), *args,
                       timeout=240)
     assert proc.stdout.count("epoch 1/2") == 1  # only rank 0 reports
