@@ -116,20 +116,32 @@ def physics_baselines(scene, truth: dict, coarse: list[int]) -> dict:
 
     free = ~pinned_mask(scene)
     out = {}
+    failed = None
     for s_new in range(scene.substeps - 1, 0, -1):
         F = scene.substeps / s_new
-        sc = scene.replace(substeps=s_new)
-        status, step, X = run_unvalidated(sc.replace(max_stretch=1e9), 1000, 100)
-        ok = status == 0 and np.isfinite(X).all()
-        rec = {"substeps": s_new, "dt_factor": F, "stable": bool(ok)}
-        if ok:
-            err = [metrics.rel_rmse(X[f], truth["x"][f], free, scene.width) for f in (1, 10)]
-            rec.update(rel_rmse_100=err[0], rel_rmse_1000=err[1],
-                       cost=time_unvalidated(sc))
-            rec["stable"] = bool(err[1] < metrics.RMSE_LIMIT)
-        else:
-            rec["unstable_at_step"] = step
+        rec = {"substeps": s_new, "dt_factor": F, "stable": False}
         out[f"physics-dt:{F:.3g}"] = rec
+        if failed is not None:  # an even larger substep: not run
+            rec["not_run"] = f"the substep of physics-dt:{failed:.3g} already failed"
+            continue
+        sc = scene.replace(substeps=s_new, max_stretch=1e9)
+        t0 = time.process_time()
+        status, step, X = run_unvalidated(sc, 1000, 100)
+        cpu = time.process_time() - t0
+        if not (status == 0 and np.isfinite(X).all()):
+            rec["unstable_at_step"] = step
+            failed = F
+            continue
+        err = [metrics.rel_rmse(X[f], truth["x"][f], free, scene.width) for f in (1, 10)]
+        rec.update(rel_rmse_100=err[0], rel_rmse_1000=err[1], stable=bool(
+            err[1] < metrics.RMSE_LIMIT))
+        # a baseline that can be the cheapest one of a model's error is timed as the
+        # reference is (best of 3 over 2,000 steps); a grossly wrong one (the strain limit
+        # sweeping at its cap every substep) from its single 1,000-step run
+        rec["cost"] = (time_unvalidated(sc) if err[1] <= 0.05
+                       else cpu / (1000 * scene.dt))
+        if err[1] > metrics.RMSE_LIMIT:
+            failed = F
     for n in coarse:
         sc = coarse_scene(scene, n)
         status, step, X = run_unvalidated(sc.replace(max_stretch=1e9), 1000, 100)

@@ -100,6 +100,9 @@ class SubspaceModel:
                  unroll_epochs: int = 20, noise: float = 0.01, clip: float = 1.0,
                  sample_stride: int = 1, basis_stride: int = 1, basis_method: str = "auto",
                  velocity_weight: float = 1.0, component_weight: float = 0.1,
+                 dagger_rounds: int = 0, dagger_horizon: int = 20000,
+                 dagger_every: int = 1000, dagger_window: int = 4, dagger_epochs: int = 10,
+                 dagger_scene_stride: int = 4, dagger_max_stretch: float = 2.0,
                  seed: int = 0, backend: str = "mpi"):
         self.n_components = n_components
         self.energy = energy
@@ -122,13 +125,22 @@ class SubspaceModel:
         self.basis_method = basis_method
         self.velocity_weight = velocity_weight
         self.component_weight = component_weight
+        self.dagger_rounds = dagger_rounds
+        self.dagger_horizon = dagger_horizon
+        self.dagger_every = dagger_every
+        self.dagger_window = dagger_window
+        self.dagger_epochs = dagger_epochs
+        self.dagger_scene_stride = dagger_scene_stride
+        self.dagger_max_stretch = dagger_max_stretch
         self.seed = seed
         self.backend = backend
 
     _PARAMS = ("n_components", "energy", "k_steps", "state", "hidden", "depth", "activation",
                "lr", "unroll_lr", "weight_decay", "batch_size", "epochs", "unroll",
                "unroll_epochs", "noise", "clip", "sample_stride", "basis_stride",
-               "basis_method", "velocity_weight", "component_weight", "seed", "backend")
+               "basis_method", "velocity_weight", "component_weight", "dagger_rounds",
+               "dagger_horizon", "dagger_every", "dagger_window", "dagger_epochs",
+               "dagger_scene_stride", "dagger_max_stretch", "seed", "backend")
 
     def get_params(self) -> dict:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -163,6 +175,16 @@ class SubspaceModel:
                              f"{self.lr}, {self.unroll_lr}, {self.noise}")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"subspace: activation must be one of {sorted(_ACTIVATIONS)}")
+        if int(self.dagger_rounds):
+            if self.state != "velocity":
+                raise ValueError("subspace: dagger rounds need --state velocity")
+            for name in ("dagger_horizon", "dagger_every", "dagger_window", "dagger_epochs",
+                         "dagger_scene_stride"):
+                if int(getattr(self, name)) < 1:
+                    raise ValueError(f"subspace: {name} must be >= 1")
+            if int(self.dagger_every) % K or int(self.dagger_horizon) < int(self.dagger_every):
+                raise ValueError(f"subspace: dagger_every must be a multiple of K = {K} and "
+                                 f"at most dagger_horizon")
         return K // int(save_every)
 
     # ====================================================================== fitting
@@ -194,6 +216,8 @@ class SubspaceModel:
         val = self._reduce(data, data.val, k)
         self._fit_stats(train, k, comm)
         self._fit_dynamics(train, val, k, comm, ckdir, say)
+        if int(self.dagger_rounds):
+            self._dagger(data, train, val, k, comm, ckdir, say)
         self.n_features_in_ = int(2 * C + 2 * len(self.time_inputs_) + len(self.constants_))
         self.n_outputs_ = int(self._n_out())
         return self
@@ -251,7 +275,7 @@ class SubspaceModel:
             q = self.basis_.transform(fs.x)
             qd = np.asarray(fs.v, dtype=np.float64) @ U.T
             out.append({"index": fs.index, "s": state_rows(self.state, q, qd, k),
-                        "exo": fs.exo, "const": fs.const})
+                        "exo": fs.exo, "const": fs.const, "scene": fs.scene})
         return out
 
     def _targets(self, s: np.ndarray, k: int) -> np.ndarray:
@@ -319,7 +343,8 @@ class SubspaceModel:
         if not scenes:
             C2 = 2 * self.basis_.n_components_
             return {"z": torch.zeros((0, C2)), "e": torch.zeros((0, len(self.time_inputs_))),
-                    "c": torch.zeros((0, len(self.constants_))), "starts": [], "frames": []}
+                    "c": torch.zeros((0, len(self.constants_))), "starts": [], "frames": [],
+                    "fixed": []}
         z = np.concatenate([(t["s"] - self.s_mean_) / self.s_std_ for t in scenes])
         e = np.concatenate([(t["exo"][:, self.time_inputs_] - self.e_mean_) / self.e_std_
                             for t in scenes])
@@ -330,7 +355,7 @@ class SubspaceModel:
         return {"z": torch.from_numpy(z.astype(np.float32)),
                 "e": torch.from_numpy(e.astype(np.float32)),
                 "c": torch.from_numpy(c.astype(np.float32)), "starts": starts,
-                "frames": frames}
+                "frames": frames, "fixed": [bool(t.get("fixed")) for t in scenes]}
 
     def _step_consts(self) -> dict:
         """float32 constants of one model step in standardised state space (see `_advance`)."""
@@ -358,13 +383,15 @@ class SubspaceModel:
 
     def _windows(self, T: dict, k: int, window: int, offset: int) -> np.ndarray:
         """Start rows (in T's stacked frames) of every window: starts every `sample_stride`
-        frames from `offset`, room for `window` model steps."""
+        frames from `offset`, room for `window` model steps; a physics continuation of a
+        model state (`fixed`) starts at its first frame, the model's own state."""
         rows = []
         st = int(self.sample_stride)
-        for s0, F in zip(T["starts"], T["frames"], strict=True):
+        for s0, F, fixed in zip(T["starts"], T["frames"], T["fixed"], strict=True):
             last = F - 1 - window * k
             if last >= 0:
-                rows.append(s0 + np.arange(offset % st, last + 1, st))
+                rows.append(s0 + (np.zeros(1, np.int64) if fixed
+                                  else np.arange(offset % st, last + 1, st)))
         return np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, np.int64)
 
     def schedule(self, epoch: int) -> tuple[int, float, int, int]:
@@ -459,12 +486,12 @@ class SubspaceModel:
         self.history_ = history
         self._export()
 
-    def _epoch(self, net, opt, params, reducer, T, k, epoch, tc, comm) -> float:
+    def _epoch(self, net, opt, params, reducer, T, k, epoch, tc, comm, plan=None) -> float:
         """One epoch over the windows of this epoch's offset; returns the mean loss per
         window step. Global batch b holds the same windows for any rank count; each rank
         sums its windows' loss, gradients are summed over ranks, clipped by their global
         norm, and every rank takes the same step."""
-        window, lr0, e_in, n_ep = self.schedule(epoch)
+        window, lr0, e_in, n_ep = plan if plan is not None else self.schedule(epoch)
         rows = self._windows(T, k, window, epoch)
         counts = [len(rows)] if comm is None else comm.allgather(len(rows))
         rank = 0 if comm is None else comm.Get_rank()
@@ -506,6 +533,97 @@ class SubspaceModel:
             opt.step()
         net.eval()
         return loss_sum / (n_tot * window)
+
+    def _dagger(self, data, train, val, k, comm, ckdir, say) -> None:
+        """`dagger_rounds` rounds of `learn.subspace_dagger`: collect the physics' answer from
+        the states this model's long rollouts reach on every `dagger_scene_stride`-th train
+        scene, then `dagger_epochs` epochs on the data plus everything collected so far
+        (windows of `dagger_window`, at the unroll learning rate). The collected trajectories
+        sit right after their scene's own, so the global order, and every global batch, is
+        the same for any rank count. A checkpoint after each round keeps the weights each
+        round started from, so a rerun recomputes the collections exactly and resumes."""
+        from learn.mlp import _read_checkpoint, _write_checkpoint
+        from learn.subspace_dagger import collect
+
+        pos = {i: n for n, i in enumerate(data.splits["train"])}
+        chosen = [t for t in train if pos[t["index"]] % int(self.dagger_scene_stride) == 0]
+        net = self.net_
+        params = list(net.parameters())
+        for p in params:
+            p.grad = torch.zeros_like(p)
+        lr = float(self.unroll_lr) if self.unroll_lr is not None else float(self.lr) / 4
+        opt = torch.optim.AdamW(params, lr=lr, weight_decay=float(self.weight_decay))
+        tc = {key: torch.from_numpy(v) for key, v in self._step_consts().items()}
+        tc["w"] = torch.from_numpy(self.loss_weights_.astype(np.float32))
+        V = self._tensors(val)
+        n_val = len(val) if comm is None else comm.allreduce(len(val))
+        ckpt = None if ckdir is None else ckdir / "dagger.pt"
+        fingerprint = self._fingerprint(0, 0) + str(self.best_epoch_)
+        starts: list[dict] = []
+        done = 0
+        extras: list[dict] = []
+        reducer = _Reducer(comm, self.backend)
+        base_epoch = int(self.epochs) + int(self.unroll_epochs)
+        try:
+            state = _read_checkpoint(ckpt, comm)
+            if state is not None and state["fingerprint"] == fingerprint:
+                starts = [state[f"start{r}"] for r in range(int(state["rounds_done"]))]
+                for sd in starts:  # the collections, replayed from the same weights
+                    net.load_state_dict(sd)
+                    self._export()
+                    extras += collect(self, chosen, k, **self._dagger_kw())[0]
+                net.load_state_dict(state["model"])
+                opt.load_state_dict(state["optimizer"])
+                done = int(state["rounds_done"])
+                self.history_ = json.loads(state["history"])
+            for r in range(done, int(self.dagger_rounds)):
+                self._export()
+                starts.append(copy.deepcopy(net.state_dict()))
+                new, info = collect(self, chosen, k, **self._dagger_kw())
+                extras += new
+                tot = np.array([info["visited"], info["labelled"], info["skipped_stretched"]],
+                               np.float64)
+                if comm is not None and comm.Get_size() > 1:
+                    tot = ordered_sum(comm, (tot[None],), lambda b: (b.sum(0),), block=1)[0]
+                say(f"  dagger round {r + 1}/{self.dagger_rounds}: {int(tot[1])} physics "
+                    f"continuations of {int(tot[0])} drifted states ({int(tot[2])} stretched "
+                    f"past {self.dagger_max_stretch} skipped)")
+                by_scene: dict[int, list[dict]] = {}
+                for x in extras:
+                    by_scene.setdefault(x["index"], []).append(x)
+                merged = [y for t in train for y in [t, *by_scene.get(t["index"], [])]]
+                T = self._tensors(merged)
+                E = int(self.dagger_epochs)
+                for e in range(E):
+                    epoch = base_epoch + r * E + e
+                    loss = self._epoch(net, opt, params, reducer, T, k, epoch, tc, comm,
+                                       plan=(int(self.dagger_window), lr, e, E))
+                    rec = {"epoch": epoch, "window": int(self.dagger_window),
+                           "train_loss": loss, "dagger_round": r + 1,
+                           "dagger_states": int(tot[1])}
+                    if n_val:
+                        rec.update(self._val_error(net, V, k, tc, comm))
+                    self.history_.append(rec)
+                    say("  dagger epoch {}/{}: train loss {:.4g}{}".format(
+                        e + 1, E, loss, f", val rel_rmse mean {rec['val_rel_rmse_mean']:.4g}, "
+                        f"at 1k {rec['val_rel_rmse_1000']:.4g}" if n_val else ""))
+                if ckpt is not None:
+                    _write_checkpoint(ckpt, comm, {
+                        "model": net.state_dict(), "optimizer": opt.state_dict(),
+                        "rounds_done": r + 1, "fingerprint": fingerprint,
+                        "history": json.dumps(self.history_),
+                        **{f"start{i}": sd for i, sd in enumerate(starts)}})
+        finally:
+            reducer.close()
+        net.eval()
+        self.net_ = net
+        self.best_epoch_ = len(self.history_) - 1  # the last DAgger epoch is kept
+        self._export()
+
+    def _dagger_kw(self) -> dict:
+        return {"horizon": int(self.dagger_horizon), "every": int(self.dagger_every),
+                "window": int(self.dagger_window),
+                "max_stretch": float(self.dagger_max_stretch)}
 
     def _val_error(self, net, V: dict, k: int, tc: dict, comm) -> dict:
         """Reduced-space rollouts of the val scenes over their stored horizon (from frame 0):

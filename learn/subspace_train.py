@@ -112,7 +112,21 @@ def train_subspace(dataset_path: str | Path, out: str | Path, params: dict, comm
                                    "unroll": int(est.unroll),
                                    "unroll_epochs": int(est.unroll_epochs),
                                    "one_step_epochs": int(est.epochs),
-                                   "loss": "every unrolled step, gradient through the unroll"},
+                                   "loss": "every unrolled step, gradient through the unroll",
+                                   "dagger": {
+                                       "rounds": int(est.dagger_rounds),
+                                       "horizon": int(est.dagger_horizon),
+                                       "state_every": int(est.dagger_every),
+                                       "window": int(est.dagger_window),
+                                       "epochs": int(est.dagger_epochs),
+                                       "scene_stride": int(est.dagger_scene_stride),
+                                       "max_stretch": float(est.dagger_max_stretch),
+                                       "labels": "the solver from the decoded states the "
+                                                 "model's own rollouts reach",
+                                       "states_per_round": {
+                                           str(h["dagger_round"]): h["dagger_states"]
+                                           for h in est.history_ if h.get("dagger_round")}}
+                                   if int(est.dagger_rounds) else None},
                      "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
     }
     loaded = None

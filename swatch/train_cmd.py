@@ -51,9 +51,16 @@ _SUBSPACE = {"components": "n_components", "energy": "energy", "k_steps": "k_ste
              "sample_stride": "sample_stride", "basis_stride": "basis_stride",
              "basis_method": "basis_method", "velocity_weight": "velocity_weight",
              "component_weight": "component_weight"}
-_SHARED = {"hidden": "hidden", "depth": "depth", "activation": "activation", "lr": "lr",
+_SHARED = {"dagger": "dagger_rounds", "dagger_horizon": "dagger_horizon",
+           "dagger_state_every": "dagger_every", "dagger_window": "dagger_window",
+           "dagger_epochs": "dagger_epochs", "dagger_scene_stride": "dagger_scene_stride",
+           "dagger_max_stretch": "dagger_max_stretch",
+           "hidden": "hidden", "depth": "depth", "activation": "activation", "lr": "lr",
            "weight_decay": "weight_decay", "batch_size": "batch_size", "epochs": "epochs",
            "backend": "backend"}
+_PER_VERTEX_DAGGER_DEFAULTS = {"dagger_steps": 500, "dagger_drift": 1e-3,
+                               "dagger_max_states": 20, "dagger_every": 10,
+                               "dagger_scenes": None}
 #: options of other kinds that mean nothing to the subspace model
 _NOT_SUBSPACE = ("alpha", "no_intercept", "k", "weights", "trees", "variant", "max_depth",
                  "min_samples_leaf", "max_features", "max_samples", "forest_rows", "noise",
@@ -102,6 +109,19 @@ def add_subspace_args(ap: argparse.ArgumentParser) -> None:
                    help="with --train-scenes: the val scenes (default none)")
     g.add_argument("--split-seed", type=int, default=0,
                    help="seed of the split hash (learn.features.split_of; default 0)")
+    g.add_argument("--dagger-horizon", type=int, metavar="N",
+                   help="with --dagger ROUNDS: steps of the model's own rollouts from the "
+                        "start of training scenes (20000)")
+    g.add_argument("--dagger-state-every", type=int, metavar="N",
+                   help="keep a drifted state every N steps of them (1000)")
+    g.add_argument("--dagger-window", type=int, metavar="W",
+                   help="model steps of physics from each kept state, the window trained on "
+                        "(4)")
+    g.add_argument("--dagger-epochs", type=int, help="epochs per round (10)")
+    g.add_argument("--dagger-scene-stride", type=int, metavar="N",
+                   help="roll out every N-th train scene (4)")
+    g.add_argument("--dagger-max-stretch", type=float,
+                   help="skip drifted states stretched past this (2.0)")
     g.add_argument("--basis-cache", metavar="DIR",
                    help="keep the data's basis (256 leading components) in DIR and reuse it "
                         "for other models of the same data and split")
@@ -112,8 +132,13 @@ def subspace_params(args: argparse.Namespace) -> dict:
     for flag in _NOT_SUBSPACE:
         if getattr(args, flag, None) not in (None, False, 0):
             raise ValueError(f"--{flag.replace('_', '-')} is not a subspace option")
-    if args.dagger:
-        raise ValueError("--dagger is for per-vertex models, not the subspace model")
+    for flag in ("dagger_steps", "dagger_drift", "dagger_max_states", "dagger_every",
+                 "dagger_scenes"):
+        if getattr(args, flag) != _PER_VERTEX_DAGGER_DEFAULTS[flag]:
+            raise ValueError(f"--{flag.replace('_', '-')} is a per-vertex DAgger option; the "
+                             "subspace model's are --dagger-horizon, --dagger-state-every, "
+                             "--dagger-window, --dagger-epochs, --dagger-scene-stride, "
+                             "--dagger-max-stretch")
     params = {name: getattr(args, flag) for flag, name in {**_SUBSPACE, **_SHARED}.items()
               if getattr(args, flag, None) is not None}
     params["seed"] = args.seed
@@ -159,11 +184,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.model == "spring" and args.dagger:
         ap.error("--dagger is for per-vertex models, not the spring law")
     if args.model != "subspace":
-        for flag in list(_SUBSPACE) + ["train_scenes", "val_scenes", "basis_cache"]:
+        for flag in list(_SUBSPACE) + ["train_scenes", "val_scenes", "basis_cache",
+                                       "dagger_horizon", "dagger_state_every",
+                                       "dagger_window", "dagger_epochs",
+                                       "dagger_scene_stride", "dagger_max_stretch"]:
             if getattr(args, flag, None) is not None:
                 ap.error(f"--{flag.replace('_', '-')} is a subspace option, not for --model "
                          f"{args.model}")
-    if (args.model == "spring" or args.dagger) and not args.dataset:
+    if (args.model == "spring" or (args.dagger and args.model != "subspace")) \
+            and not args.dataset:
         ap.error(f"{'--model spring' if args.model == 'spring' else '--dagger'} needs "
                  "--dataset DIR (the source dataset of FEATS)")
     from learn.train import run

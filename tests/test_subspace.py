@@ -181,6 +181,35 @@ def test_one_trajectory_with_all_components_is_tracked_closely(fam, tmp_path):
     assert r.rel_rmse_at(100) < 0.01 and r.rel_rmse_at(200) < 0.02, r.rmse[[99, 199]]
 
 
+def test_dagger_rounds_train_on_physics_continuations_of_drifted_states(fam, tmp_path):
+    from learn.subspace_dagger import physics_continuation
+    from learn.subspace_train import train_subspace
+
+    params = {**SMALL, "dagger_rounds": 2, "dagger_horizon": 600, "dagger_every": 200,
+              "dagger_window": 2, "dagger_epochs": 1, "dagger_scene_stride": 2}
+    res = train_subspace(fam.path, tmp_path / "d", params, train_scenes=[0, 1, 2, 3],
+                         val_scenes=[6], log=lambda *a: None)
+    hist = res.meta["training"]["history"]
+    rounds = [h for h in hist if h.get("dagger_round")]
+    assert [h["dagger_round"] for h in rounds] == [1, 2]
+    assert all(h["dagger_states"] == 2 * 3 for h in rounds)  # 2 scenes x 3 states each
+    assert res.meta["training"]["stability"]["dagger"]["rounds"] == 2
+    assert res.meta["best_epoch"] == len(hist) - 1  # the last round's weights are kept
+    # a continuation starts at the model's own (decoded, re-encoded) state and follows the
+    # solver: its first frame re-encodes to the drifted state up to float32 decoding
+    est = res.estimator
+    from learn.subspace_train import open_dataset
+    from learn.trajectories import load_family
+
+    data = load_family(open_dataset(fam.path), train=[0], val=[])
+    tr = est._reduce(data, [0], 2)[0]
+    z = (tr["s"][3] - est.s_mean_) / est.s_std_
+    rec = physics_continuation(est, tr, 150, z, 2, 10.0)
+    assert rec["s"].shape == (2 * 2 + 1, 2 * est.n_components_) and rec["fixed"]
+    z0 = (rec["s"][0] - est.s_mean_) / est.s_std_
+    assert np.abs(z0 - z)[:est.n_components_].max() < 1e-3
+
+
 # ------------------------------------------------------------------ storage and input checks
 def test_save_load_round_trips_exactly(trained, tmp_path):
     import torch
