@@ -4,7 +4,7 @@
                          checksum, metrics, training time / ranks, versions, weights sha256
     MODEL/weights.npz    linear: plain arrays, read with numpy allow_pickle=False
     MODEL/model.skops    knn / forest: skops document, loaded with an explicit allow-list
-    MODEL/weights.pt     mlp, forcenet: a torch state_dict, read with
+    MODEL/weights.pt     mlp, forcenet, subspace: a torch state_dict, read with
                          torch.load(weights_only=True)
 
 Pickle is never loaded. Before any parser sees a weights file it must be a complete zip archive
@@ -44,12 +44,14 @@ MODEL_JSON = "model.json"
 #: kind -> weights file name (the per-vertex estimators, fit on feature rows)
 WEIGHTS = {"linear": "weights.npz", "knn": "model.skops", "forest": "model.skops",
            "mlp": "weights.pt"}
-#: every kind a model directory may hold: the per-vertex estimators and forcenet (fit on
-#: whole states, `learn.forcenet`)
-ALL_WEIGHTS = {**WEIGHTS, "forcenet": "weights.pt"}
+#: every kind a model directory may hold: the per-vertex estimators and the kinds trained on
+#: whole states or trajectories of a dataset (`learn.forcenet`, `learn.subspace`: their own
+#: fit and command-line path, the same directory format)
+ALL_WEIGHTS = {**WEIGHTS, "forcenet": "weights.pt", "subspace": "weights.pt"}
 _CLASSES = {"linear": ("learn.linear", "RidgeRegressor"), "knn": ("learn.knn", "KNNRegressor"),
             "forest": ("learn.forest", "ForestRegressor"), "mlp": ("learn.mlp", "MLPRegressor"),
-            "forcenet": ("learn.forcenet", "ForceNet")}
+            "forcenet": ("learn.forcenet", "ForceNet"),
+            "subspace": ("learn.subspace", "SubspaceModel")}
 
 
 class _Kinds(Mapping):
@@ -174,7 +176,7 @@ def _weights_bytes(est) -> bytes:
         import skops.io as sio
 
         return sio.dumps(est.to_state())
-    elif est.kind in ("mlp", "forcenet"):
+    elif est.kind in ("mlp", "forcenet", "subspace"):
         import torch
 
         torch.save(est.to_state(), buf)
@@ -199,6 +201,8 @@ def save_model(path: str | Path, estimator, meta: dict | None = None) -> dict:
     data = _weights_bytes(estimator)
     wname = ALL_WEIGHTS[kind]
     doc = dict(meta or {})
+    if hasattr(estimator, "extra_meta"):  # a trajectory kind's own record (family, capacity)
+        doc.update(estimator.extra_meta())
     fs = doc.get("feature_set")
     if fs is not None and not isinstance(fs, dict):
         doc["feature_set"] = fs.to_dict()
@@ -342,6 +346,9 @@ def _decode(kind: str, params: dict, data: bytes, meta: dict, file: Path):
     if not isinstance(state, dict) or not all(isinstance(k, str) and torch.is_tensor(v)
                                               for k, v in state.items()):
         raise ModelError(f"{file}: expected a dict of tensors")
+    if kind == "subspace":  # its record (family, inputs) lives in model.json
+        return cls.from_state(params, state, int(meta["n_features"]), int(meta["n_outputs"]),
+                              meta=meta)
     return cls.from_state(params, state, int(meta["n_features"]), int(meta["n_outputs"]))
 
 

@@ -389,12 +389,29 @@ def make_plan(a: argparse.Namespace) -> Plan:
         datasets.append((tag, ds, sha, scenes, how))
         refs += [SceneRef(tag, i, str(Path(path).resolve()), sha) for i in scenes]
         mine = [ds.read_scene(i).scene for i in scenes]
+        _check_applies(methods, mine, path)
         objs += mine
         sizes = sorted((sc.n_vertices, sc.index) for sc in mine)
         show.add(SceneRef(tag, sizes[len(sizes) // 2][1], "", sha).key)
     frame_every = a.frame_every or max(1, a.steps // 50)
     settings = Settings(a.steps, a.long, a.long_scenes, a.split, a.max_scenes, frame_every)
     return Plan(methods, datasets, refs, show, settings, objs)
+
+
+def _check_applies(methods, scenes, path) -> None:
+    """Refuse, before any work, a model that serves one scene family (subspace) on a dataset
+    outside it: evaluate it on its family's datasets (with the physics baselines) instead."""
+    for m in methods:
+        model = getattr(m, "model", None)
+        check = getattr(model, "check_scene", None)
+        if check is None:
+            continue
+        for sc in scenes:
+            try:
+                check(sc)
+            except ValueError as e:
+                raise ValueError(f"{path}: method {m.name} does not serve scene {sc.index}: "
+                                 f"{e}; evaluate it on its own family's datasets") from None
 
 
 def run_pairs(pairs: list[tuple[int, int, bool]], plan: Plan, store: Store, comm,

@@ -122,13 +122,20 @@ def model_capacity(meta: dict) -> dict:
         cap.update(trees=p.get("n_estimators"), max_depth=p.get("max_depth"))
     elif kind == "knn":
         cap["k"] = p.get("n_neighbors", p.get("k"))
+    elif kind == "forcenet":
+        cap.update(hidden=int(p.get("hidden", 0)), depth=int(p.get("depth", 0)),
+                   activation=p.get("activation"))
+        if meta.get("n_weights") is not None:
+            cap["n_weights"] = int(meta["n_weights"])
     elif kind == "spring":
         basis = meta.get("basis") or {}
         cap["material"] = bool(basis.get("material", True))
         cap["n_weights"] = len(meta.get("coef") or [])
-    for key in ("components", "K", "k_steps"):  # reduced models (issue 13) record these
-        if key in meta:
-            cap[key] = meta[key]
+    elif kind == "subspace":  # its own record: components, K, width, depth, parameters
+        c = dict(meta.get("capacity") or {})
+        cap.update(c)
+        if "parameters" in c and "n_weights" not in c:
+            cap["n_weights"] = int(c["parameters"])
     return cap
 
 

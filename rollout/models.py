@@ -90,7 +90,8 @@ class LearnedModel(RolloutModel):
 
 def load_rollout_model(spec: str | Path) -> RolloutModel:
     """`physics`, a spring-law directory (`learn.spring`), or any `learn.store` model dir
-    (a forcenet directory loads as the `learn.forcenet.ForceNet` itself)."""
+    (a forcenet directory loads as the `learn.forcenet.ForceNet` itself; a `subspace` one gives
+    a model whose rollout the engine hands to `rollout.subspace`)."""
     if str(spec) == "physics":
         return PhysicsModel()
     path = Path(spec)
@@ -113,5 +114,8 @@ def load_rollout_model(spec: str | Path) -> RolloutModel:
 
     if kind == "forcenet":  # a force network is its own rollout model (compiled kernel)
         return load_model(path).estimator
+    if kind == "subspace":  # steps its reduced state: its own rollout path (rollout.subspace)
+        from rollout.subspace import load_subspace
 
+        return load_subspace(load_model(path))
     return LearnedModel(load_model(path), name=str(kind))

@@ -10,6 +10,8 @@ of FEATS, read from the source dataset (it needs states along springs, not box f
 read from the dataset: FEATS is either a feature directory (its train / val split, with
 `--dataset`) or the dataset itself (the dataset config's split); `--dagger N` then runs the
 force network's own DAgger rounds (`rollout.forcenet_dagger`).
+`--model subspace` (`learn.subspace_train`) takes the DATASET itself as the positional argument:
+a PCA basis of one scene family's states and an MLP advancing the reduced state K steps.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     from learn.forcenet import SCALES
     from learn.train import build_parser as train_parser
 
-    ap = train_parser(extra_kinds=("spring", "forcenet"))
+    ap = train_parser(extra_kinds=("spring", "forcenet", "subspace"))
     s = ap.add_argument_group("spring (the conservative learned spring law; needs --dataset)")
     s.add_argument("--spring-blind", action="store_true",
                    help="one force curve per spring offset for every cloth (do not scale the "
@@ -46,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--fn-body-material", choices=("yes", "no"), default=None,
                    help="whether the network body also sees the material inputs (yes); "
                         "with 'no' the material enters through the scale heads only")
+    add_subspace_args(ap)
     g = ap.add_argument_group("self-correction (DAgger; needs --dataset)")
     g.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="after training, run ROUNDS rounds of DAgger: roll the model out on "
@@ -61,6 +64,121 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--dagger-scenes", type=int, nargs="+",
                    help="training scenes to roll out on (default: the train split)")
     return ap
+
+
+#: subspace option -> SubspaceModel parameter; the mlp options below are shared with it
+_SUBSPACE = {"components": "n_components", "energy": "energy", "k_steps": "k_steps",
+             "state": "state", "unroll": "unroll", "unroll_epochs": "unroll_epochs",
+             "unroll_lr": "unroll_lr", "clip": "clip", "state_noise": "noise",
+             "sample_stride": "sample_stride", "basis_stride": "basis_stride",
+             "basis_method": "basis_method", "velocity_weight": "velocity_weight",
+             "component_weight": "component_weight"}
+_SHARED = {"dagger": "dagger_rounds", "dagger_horizon": "dagger_horizon",
+           "dagger_state_every": "dagger_every", "dagger_window": "dagger_window",
+           "dagger_epochs": "dagger_epochs", "dagger_scene_stride": "dagger_scene_stride",
+           "dagger_max_stretch": "dagger_max_stretch",
+           "hidden": "hidden", "depth": "depth", "activation": "activation", "lr": "lr",
+           "weight_decay": "weight_decay", "batch_size": "batch_size", "epochs": "epochs",
+           "backend": "backend"}
+_PER_VERTEX_DAGGER_DEFAULTS = {"dagger_steps": 500, "dagger_drift": 1e-3,
+                               "dagger_max_states": 20, "dagger_every": 10,
+                               "dagger_scenes": None}
+#: options of other kinds that mean nothing to the subspace model
+_NOT_SUBSPACE = ("alpha", "no_intercept", "k", "weights", "trees", "variant", "max_depth",
+                 "min_samples_leaf", "max_features", "max_samples", "forest_rows", "noise",
+                 "max_rows", "pushforward", "schedule")
+
+
+def add_subspace_args(ap: argparse.ArgumentParser) -> None:
+    g = ap.add_argument_group(
+        "subspace (the positional argument is the DATASET; the mlp options --hidden, "
+        "--depth, --activation, --lr, --weight-decay, --batch-size, --epochs, --backend apply)")
+    c = g.add_mutually_exclusive_group()
+    c.add_argument("--components", type=int, metavar="C",
+                   help="PCA components of the basis (default: by --energy)")
+    c.add_argument("--energy", type=float, metavar="E",
+                   help="fewest components holding this fraction of the states' variance "
+                        "(default 0.9999)")
+    g.add_argument("--k-steps", type=int, metavar="K",
+                   help="solver steps per network evaluation; a multiple of the dataset's "
+                        "save_every (50)")
+    g.add_argument("--state", choices=["velocity", "history"],
+                   help="the reduced state's second half: velocities projected on the basis, "
+                        "or the positions' change over the last K steps (velocity)")
+    g.add_argument("--unroll", type=int, metavar="W",
+                   help="longest window of unrolled model steps; windows double from 2 up to "
+                        "it over the unroll epochs (8)")
+    g.add_argument("--unroll-epochs", type=int, help="epochs of unrolled windows (20)")
+    g.add_argument("--unroll-lr", type=float, help="learning rate of the unroll epochs "
+                   "(default --lr / 4)")
+    g.add_argument("--clip", type=float, help="clip the gradient's global norm (1; 0: off)")
+    g.add_argument("--state-noise", type=float, metavar="SIGMA",
+                   help="noise on each window's start state, x each reduced coordinate's std "
+                        "(0.01)")
+    g.add_argument("--sample-stride", type=int, help="window starts every N saved frames, "
+                   "shifted by one every epoch (1)")
+    g.add_argument("--basis-stride", type=int, help="fit the basis on every N-th saved frame "
+                   "(1)")
+    g.add_argument("--basis-method", choices=["auto", "exact", "subspace"],
+                   help="full covariance eigendecomposition or block subspace iteration "
+                        "(auto: exact up to D = 4096)")
+    g.add_argument("--velocity-weight", type=float, help="weight of the velocity error (1)")
+    g.add_argument("--component-weight", type=float,
+                   help="share of the per-component standardised error in the loss (0.1)")
+    g.add_argument("--train-scenes", type=int, nargs="+", metavar="I",
+                   help="train on these scenes (default: the dataset config's train split)")
+    g.add_argument("--val-scenes", type=int, nargs="*", metavar="I",
+                   help="with --train-scenes: the val scenes (default none)")
+    g.add_argument("--split-seed", type=int, default=0,
+                   help="seed of the split hash (learn.features.split_of; default 0)")
+    g.add_argument("--dagger-horizon", type=int, metavar="N",
+                   help="with --dagger ROUNDS: steps of the model's own rollouts from the "
+                        "start of training scenes (20000)")
+    g.add_argument("--dagger-state-every", type=int, metavar="N",
+                   help="keep a drifted state every N steps of them (1000)")
+    g.add_argument("--dagger-window", type=int, metavar="W",
+                   help="model steps of physics from each kept state, the window trained on "
+                        "(4)")
+    g.add_argument("--dagger-epochs", type=int, help="epochs per round (10)")
+    g.add_argument("--dagger-scene-stride", type=int, metavar="N",
+                   help="roll out every N-th train scene (4)")
+    g.add_argument("--dagger-max-stretch", type=float,
+                   help="skip drifted states stretched past this (2.0)")
+    g.add_argument("--basis-cache", metavar="DIR",
+                   help="keep the data's basis (256 leading components) in DIR and reuse it "
+                        "for other models of the same data and split")
+
+
+def subspace_params(args: argparse.Namespace) -> dict:
+    """SubspaceModel parameters from the command line; other kinds' options refused."""
+    for flag in _NOT_SUBSPACE:
+        if getattr(args, flag, None) not in (None, False, 0):
+            raise ValueError(f"--{flag.replace('_', '-')} is not a subspace option")
+    for flag in ("dagger_steps", "dagger_drift", "dagger_max_states", "dagger_every",
+                 "dagger_scenes"):
+        if getattr(args, flag) != _PER_VERTEX_DAGGER_DEFAULTS[flag]:
+            raise ValueError(f"--{flag.replace('_', '-')} is a per-vertex DAgger option; the "
+                             "subspace model's are --dagger-horizon, --dagger-state-every, "
+                             "--dagger-window, --dagger-epochs, --dagger-scene-stride, "
+                             "--dagger-max-stretch")
+    params = {name: getattr(args, flag) for flag, name in {**_SUBSPACE, **_SHARED}.items()
+              if getattr(args, flag, None) is not None}
+    params["seed"] = args.seed
+    return params
+
+
+def train_subspace(args: argparse.Namespace, comm) -> None:
+    """Fit the subspace model on the DATASET given as the positional argument."""
+    from learn.subspace_train import train_subspace as fit
+
+    if args.dataset and str(args.dataset) != str(args.feats):
+        raise ValueError("--model subspace reads the dataset given as the positional argument; "
+                         "drop --dataset")
+    if args.val_scenes and not args.train_scenes:
+        raise ValueError("--val-scenes needs --train-scenes")
+    fit(args.feats, args.out, subspace_params(args), comm, train_scenes=args.train_scenes,
+        val_scenes=args.val_scenes if args.train_scenes else None,
+        split_seed=args.split_seed, threads=args.threads, basis_cache=args.basis_cache)
 
 
 def train_spring(args: argparse.Namespace, comm) -> None:
@@ -157,7 +275,15 @@ def main(argv: list[str] | None = None) -> int:
             params_from_args(args)
         except SystemExit as exc:
             ap.error(str(exc).removeprefix("swatch train: error: "))
-    if (args.model == "spring" or (args.dagger and args.model != "forcenet")) \
+    if args.model != "subspace":
+        for flag in list(_SUBSPACE) + ["train_scenes", "val_scenes", "basis_cache",
+                                       "dagger_horizon", "dagger_state_every",
+                                       "dagger_window", "dagger_epochs",
+                                       "dagger_scene_stride", "dagger_max_stretch"]:
+            if getattr(args, flag, None) is not None:
+                ap.error(f"--{flag.replace('_', '-')} is a subspace option, not for --model "
+                         f"{args.model}")
+    if (args.model == "spring" or (args.dagger and args.model not in ("forcenet", "subspace"))) \
             and not args.dataset:
         ap.error(f"{'--model spring' if args.model == 'spring' else '--dagger'} needs "
                  "--dataset DIR (the source dataset of FEATS)")
@@ -179,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
                                     scenes=args.dagger_scenes, steps=args.dagger_steps,
                                     drift=args.dagger_drift, collect_every=args.dagger_every,
                                     max_states=args.dagger_max_states, threads=args.threads)
+            return 0
+        if args.model == "subspace":
+            train_subspace(args, comm)
             return 0
         run(args, comm)
         if args.dagger:
