@@ -6,7 +6,7 @@
 # 1. generate 96 scenes of jobs/train.toml and the 64 scenes of jobs/heldout.toml;
 # 2. features stencil-k5b1-wind (every 2nd saved frame, at most 8,000 rows a scene);
 # 3. train the models that exist: ridge, two MLPs (a capacity sweep), a small forest, the
-#    spring law material-scaled and material-blind;
+#    spring law material-scaled and material-blind, forcenet at three widths;
 # 4. evaluate every model and the physics baselines on the train family's held-out (test)
 #    split and on heldout scenes, 1,000 steps, the long horizon on a bounded subset;
 # 5. draw the report.
@@ -55,6 +55,11 @@ train mlp-3x128 --model mlp --hidden 128 --depth 3 --epochs 12
 train forest-16x12 --model forest --trees 16 --max-depth 12 --max-samples 0.25 --max-features 0.3
 train spring --model spring --dataset "$OUT/train"
 train spring-blind --model spring --spring-blind --dataset "$OUT/train"
+# forcenet (learned pair forces, docs/forcenet.md): a width sweep at depth 1
+for w in 4 8 16; do
+  train "forcenet-1x$w" --model forcenet --dataset "$OUT/train" --depth 1 --hidden "$w" \
+    --activation relu --fn-frame-stride 4
+done
 [ "${STOP_AFTER_TRAIN:-0}" = 1 ] && exit 0
 
 # evaluate: every model + the physics baselines; 1,000 steps; methods stable over them go on

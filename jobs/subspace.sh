@@ -7,10 +7,11 @@
 #    from another seed (32 and 24), on 2 ranks;
 # 2. train the base model of each family and the 32x32 capacity sweep (components, K, width,
 #    the state), one rank each (the machine is shared);
-# 3. evaluate every model beside the physics baselines on the held-out scenes
-#    (jobs/subspace.py evaluate), 100,000 steps on every held-out scene beside the truth
-#    (stability) and ten simulated hours on one held-out scene without it (long);
-# 4. print the tables.
+# 3. evaluate every model beside the physics baselines on the held-out scenes with
+#    `swatch evaluate` (1,000 steps on 16 scenes, 100,000 beside the truth on the first 2;
+#    the 64x64 family: 8 scenes, 1 long) and draw each family's report (docs/report-family-*);
+# 4. 100,000 steps on every held-out scene without the truth (jobs/subspace.py stability)
+#    and ten simulated hours on one held-out scene (long), stopping where the model fails.
 # Every stage resumes: a finished dataset or model directory is kept, the evaluation computes
 # only missing (scene, method) pairs, the stability runs only missing scenes.
 set -euo pipefail
@@ -45,6 +46,13 @@ RECIPE=(--hidden 256 --depth 3 --epochs 40 --unroll-epochs 30 --unroll 8 --sampl
 train s32 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s64 "$DATA/family-64" --components 64 --k-steps 50 --basis-stride 2 "${RECIPE[@]}"
 # capacity sweep on 32x32, one knob at a time around s32
+# the stability recipe of the best 32x32 model: windows of 16, noise 0.03, 40 unrolled epochs
+train s32-u16 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+  "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03
+# ... and two DAgger rounds in the reduced space after it (every 8th train scene)
+train s32-u16-dagger "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+  "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 \
+  --basis-cache "$OUT/basis-cache" --dagger 2 --dagger-scene-stride 8
 train s32-c16 "$DATA/family-32" --components 16 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s32-c32 "$DATA/family-32" --components 32 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s32-c128 "$DATA/family-32" --components 128 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
@@ -55,22 +63,25 @@ train s32-h64 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
 train s32-h128 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
   "${RECIPE[@]}" --hidden 128
 
+EVAL=(timeout 14400 "${MPI[@]}" evaluate --steps 1000 --long 100000 --split all --no-progress)
 SWEEP=()
-for m in s32 s32-c16 s32-c32 s32-c128 s32-k20 s32-k100 s32-h64 s32-h128; do
-  SWEEP+=(--model "$m=$OUT/models/$m")
+for m in s32 s32-u16 s32-u16-dagger s32-c16 s32-c32 s32-c128 s32-k20 s32-k100 s32-h64 s32-h128; do
+  [ -f "$OUT/models/$m/model.json" ] && SWEEP+=("$OUT/models/$m")
 done
-timeout 14400 "$BIN/python" jobs/subspace.py evaluate --heldout "$DATA/family-32-heldout" \
-  "${SWEEP[@]}" --out "$OUT/eval-32" --coarse 24 16 11 8 6 4
-timeout 14400 "$BIN/python" jobs/subspace.py evaluate --heldout "$DATA/family-64-heldout" \
-  --model "s64=$OUT/models/s64" --out "$OUT/eval-64" --coarse 32 22 16 11 8 6
+"${EVAL[@]}" "${SWEEP[@]}" baselines physics-coarse:8 --dataset "$DATA/family-32-heldout" \
+  --out "$OUT/eval-s32" --long-scenes 2 --max-scenes 16
+"${EVAL[@]}" "$OUT/models/s64" baselines physics-coarse:8 physics-coarse:16 \
+  --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64" --long-scenes 1 --max-scenes 8
+for f in 32 64; do
+  "$BIN/python" -m swatch report "$OUT/eval-s$f" --out "docs/report-family-$f" \
+    --command "bash jobs/subspace.sh $OUT" --notes "jobs/report_notes_family.md"
+done
 timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-32-heldout" \
-  --model "$OUT/models/s32" --steps 100000 --out "$OUT/stability-32.json"
+  --model "$OUT/models/s32-u16" --steps 100000 --out "$OUT/stability-32.json"
 timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-64-heldout" \
   --model "$OUT/models/s64" --steps 100000 --out "$OUT/stability-64.json"
 for f in 32 64; do
   [ -f "$OUT/long-$f.json" ] || timeout 14400 "$BIN/python" jobs/subspace.py long \
-    --heldout "$DATA/family-$f-heldout" --model "$OUT/models/s$f" --scene 0 --hours 10 \
+    --heldout "$DATA/family-$f-heldout" --model "$OUT/models/s$([ $f = 32 ] && echo 32-u16 || echo 64)" --scene 0 --hours 10 \
     --out "$OUT/long-$f.json"
 done
-"$BIN/python" jobs/subspace.py table "$OUT/eval-32"
-"$BIN/python" jobs/subspace.py table "$OUT/eval-64"

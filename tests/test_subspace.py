@@ -365,3 +365,25 @@ if __name__ == "__main__":
     result = compare_bases(MPI.COMM_WORLD, sys.argv[1])
     if MPI.COMM_WORLD.Get_rank() == 0:
         print("RESULT " + json.dumps(result), flush=True)
+
+
+def test_evaluate_runs_it_on_its_family_and_refuses_another_before_any_work(trained, fam,
+                                                                              tmp_path, capsys):
+    """`swatch evaluate` rolls a subspace model out beside the physics on its own family's
+    scenes; on a dataset of another family it names the method and the scene and writes
+    nothing, instead of failing a rank mid-run."""
+    code, err = swatch(capsys, "evaluate", str(trained.path), "physics", "--dataset",
+                       str(fam.path), "--split", "all", "--max-scenes", "2", "--steps", "60",
+                       "--long", "0", "--out", str(tmp_path / "ev"), "--no-progress")
+    assert code == 0, err
+    doc = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
+    mine = [r for r in doc["results"] if r["method"] == trained.path.name]
+    assert len(mine) == 2 and all(r["stable_steps"] == 60 for r in mine)
+    assert all(r["timing"]["speedup"] > 0 for r in mine)
+    other = write_dummy_dataset(tmp_path / "o", [family_scenes(1)[0].replace(rows=8)])
+    code, err = swatch(capsys, "evaluate", str(trained.path), "physics", "--dataset",
+                       str(other.path), "--split", "all", "--steps", "60", "--long", "0",
+                       "--out", str(tmp_path / "ev2"), "--no-progress")
+    assert code != 0
+    assert f"method {trained.path.name} does not serve scene 0" in err and "rows" in err
+    assert not (tmp_path / "ev2" / "evaluation.json").exists()
