@@ -10,6 +10,7 @@ at its median speedup, marked with an X.
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -63,7 +64,7 @@ def _dataset_title(ev: Evaluation, tag: str) -> str:
 
 def _save(fig, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")  # legends outside the axes stay whole
     plt.close(fig)
 
 
@@ -124,7 +125,8 @@ def speed_accuracy(ev: Evaluation, path: Path, at: int = 1000) -> dict:
             fx = [pts[n]["speedup_median"] for n in front]
             fy = [y_of(pts[n]) for n in front]
             ax.plot(fx, fy, "-", color="green", lw=7, alpha=0.2, zorder=0,
-                    solid_capstyle="round", label="Pareto front: " + ", ".join(front))
+                    solid_capstyle="round",
+                    label=textwrap.fill("Pareto front: " + ", ".join(front), 60))
         order = sorted((s["speedup_median"] or 0, n) for n, s in pts.items())
         rank = {n: k for k, (_, n) in enumerate(order)}
         failed_rank = {n: k for k, n in enumerate(
