@@ -79,3 +79,12 @@ for ds in fn-train fn-heldout; do
       --max-scenes 26
 done
 "${EVAL[@]}" --summary
+
+# 6. how much of the error the physics itself makes: stiffness off by 1e-4 .. 1e-2
+for ds in fn-train fn-heldout; do
+  [ -f "$OUT/fn/sens-$ds.json" ] || timeout 3600 "$PY" jobs/sensitivity.py "$OUT/$ds" \
+      --eps 1e-4 1e-3 1e-2 --out "$OUT/fn/sens-$ds.json"
+done
+[ -f "$OUT/fn/sens-heldout-10k.json" ] || timeout 3600 "$PY" jobs/sensitivity.py \
+    "$OUT/fn-heldout" --eps 1e-4 --scenes 12 2 19 22 --steps 10000 \
+    --out "$OUT/fn/sens-heldout-10k.json"
