@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from swatch import signals
-from swatch.atomic import write_json_atomic
+from swatch.atomic import clear_stale_temporaries, write_json_atomic
 from swatch.mpi import abort_on_error, dynamic_items, rank_env_threads, world
 from swatch.progress import SharedProgress
 
@@ -237,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
             i = scenes[k]
             scene_dir = args.out if single else args.out / f"scene_{i:06d}"
             done = scene_dir / "scene_metrics.json"
+            clear_stale_temporaries(done)  # a run killed while writing it; this rank owns it
             if done.is_file():
                 try:
                     old = json.loads(done.read_text())

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from swatch import signals
-from swatch.atomic import write_bytes_atomic, write_json_atomic
+from swatch.atomic import clear_stale_temporaries, write_bytes_atomic, write_json_atomic
 from swatch.errors import EXPECTED_ERRORS
 from swatch.mpi import abort_on_error, collective_error, dynamic_items, rank_env_threads, world
 from swatch.progress import SharedProgress
@@ -288,6 +288,7 @@ class Store:
         return doc.get("record")
 
     def write(self, path: Path, fp: dict, record: dict) -> None:
+        clear_stale_temporaries(path)  # a killed run's; one rank owns a pair
         write_json_atomic(path, {"fingerprint": fp, "record": record})
 
 

@@ -50,6 +50,19 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
         raise
 
 
+def clear_stale_temporaries(path: str | Path) -> int:
+    """Remove the temporaries a killed writer of `path` left (`.NAME.XXXX.tmp` beside it).
+
+    Only for a file that one process writes at a time (a resumed unit of work): the
+    temporaries of a writer that is still running would go too. Returns how many went."""
+    path = Path(path)
+    n = 0
+    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        stale.unlink(missing_ok=True)
+        n += 1
+    return n
+
+
 def json_bytes(obj: Any, sort_keys: bool = True) -> bytes:
     """The one JSON encoding swatch writes (indent 1, no NaN, trailing newline)."""
     return (json.dumps(obj, indent=1, sort_keys=sort_keys, allow_nan=False) + "\n").encode()

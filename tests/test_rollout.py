@@ -352,10 +352,20 @@ def test_cli_serial_and_mpi_agree(tmp_path):
             k: v for k, v in rb.items() if k not in strip}
         assert ra["speedup"] > 0
         check_series(par / f"scene_{ra['scene']:06d}" / "rollout.pvd", 7, 8, 3)
+    # a run killed while writing a scene's record leaves `.scene_metrics.json.XXXX.tmp`
+    # (atomic writes): the rerun clears it, for a finished scene and for one it recomputes
+    for sc in ("scene_000000", "scene_000001"):
+        (serial / sc / ".scene_metrics.json.k1ll3d.tmp").write_text("{half")
+    (serial / "scene_000001" / "scene_metrics.json").unlink()
     # a rerun resumes: nothing is recomputed, the metrics stay the same
     before = (serial / "scene_000000" / "scene_metrics.json").stat().st_mtime_ns
     run_swatch(0, "rollout", "physics", *common, "--out", str(serial))
     assert (serial / "scene_000000" / "scene_metrics.json").stat().st_mtime_ns == before
+    assert not list(serial.rglob(".scene_metrics.json.*.tmp"))
+    again = json.loads((serial / "metrics.json").read_text())["scenes"]
+    for ra, rc in zip(a["scenes"], again, strict=True):  # scene 1 recomputed to the same
+        assert {k: v for k, v in ra.items() if k not in strip} == {
+            k: v for k, v in rc.items() if k not in strip}
     bad = run_swatch(0, "rollout", "physics", "--dataset", str(ds), "--scene", "9",
                      "--steps", "5", "--out", str(tmp_path / "x"), check=False)
     assert bad.returncode != 0 and "scene(s) [9] not in dataset" in bad.stderr
