@@ -20,7 +20,9 @@
 
 Each scene's record is written atomically to OUT/scene_NNNNNN.json and a rerun only computes
 the (scene, method) pairs missing, so it resumes after a kill and takes added models.
-Until `swatch evaluate` (issue 10) lands, this is the side-by-side evaluation.
+This `evaluate` predates `swatch evaluate` and keeps its own coarse-grid rule (stiffness kept,
+bending not rescaled, unlike `rollout.baselines`); the committed numbers come from `swatch
+evaluate` (jobs/subspace.sh), which this script's `stability` and `long` runs complement.
 """
 
 from __future__ import annotations
