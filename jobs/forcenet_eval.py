@@ -49,10 +49,11 @@ def _write(path: Path, obj) -> None:
     write_json_atomic(path, obj)
 
 
-def run(args) -> None:
+def _pairs(args):
+    """The dataset, its tag in the records, and the (name, spec, model, scene) pairs asked
+    for: every `--model` (loaded once) on every chosen scene."""
     from factory.shards import Dataset
     from learn.forcenet import config_splits
-    from rollout.engine import rollout
     from rollout.models import load_rollout_model
 
     ds = Dataset(args.dataset)
@@ -60,68 +61,70 @@ def run(args) -> None:
     scenes = args.scenes or config_splits(ds)[args.split]
     if args.max_scenes:
         scenes = scenes[:args.max_scenes]
-    for item in args.model:
-        name, _, spec = item.partition("=")
-        model = load_rollout_model(spec or name)
-        for i in scenes:
-            rec_path = args.out / name / f"{tag}-{i}-{args.horizon}.json"
-            if rec_path.is_file():
-                continue
-            sd = ds.read_scene(i)
-            pc = physics_cost_cached(args.out, tag, sd)
-            t0 = time.time()
-            r = rollout(model, sd, 0, args.horizon, every=0, keep_frames=False)
-            m = r.to_metrics(CHECKPOINTS, physics_cost=pc)
-            sc = sd.scene
-            rec = {"model": name, "spec": spec or name, "dataset": tag, "scene": int(i),
-                   "size": [sc.rows, sc.cols], "substeps": sc.substeps, "pin": sc.pin,
-                   "wind": sc.wind, "sphere": sc.sphere, "ground": sc.ground,
-                   "horizon": args.horizon, "stable_steps": r.stable_steps,
-                   "stop_reason": r.stop_reason, "rel_rmse_at": m["rel_rmse_at"],
-                   "rel_rmse_max": m["rel_rmse_max"], "cost": m["cost"], "physics_cost": pc,
-                   "speedup": m.get("speedup"), "wall_seconds": time.time() - t0}
-            _write(rec_path, rec)
-            print(f"{name} {tag}:{i} {sc.rows}x{sc.cols} stable {r.stable_steps}/"
-                  f"{args.horizon} rel@1k {_f(m['rel_rmse_at'].get('1000'))} rel@10k "
-                  f"{_f(m['rel_rmse_at'].get('10000'))} speedup {_f(m.get('speedup'))} "
-                  f"({time.time() - t0:.0f} s)", flush=True)
+
+    def gen():
+        for item in args.model:
+            name, _, spec = item.partition("=")
+            model = load_rollout_model(spec or name)
+            for i in scenes:
+                yield name, spec, model, i
+
+    return ds, tag, gen()
+
+
+def run(args) -> None:
+    from rollout.engine import rollout
+
+    ds, tag, pairs = _pairs(args)
+    for name, spec, model, i in pairs:
+        rec_path = args.out / name / f"{tag}-{i}-{args.horizon}.json"
+        if rec_path.is_file():
+            continue
+        sd = ds.read_scene(i)
+        pc = physics_cost_cached(args.out, tag, sd)
+        t0 = time.time()
+        r = rollout(model, sd, 0, args.horizon, every=0, keep_frames=False)
+        m = r.to_metrics(CHECKPOINTS, physics_cost=pc)
+        sc = sd.scene
+        rec = {"model": name, "spec": spec or name, "dataset": tag, "scene": int(i),
+               "size": [sc.rows, sc.cols], "substeps": sc.substeps, "pin": sc.pin,
+               "wind": sc.wind, "sphere": sc.sphere, "ground": sc.ground,
+               "horizon": args.horizon, "stable_steps": r.stable_steps,
+               "stop_reason": r.stop_reason, "rel_rmse_at": m["rel_rmse_at"],
+               "rel_rmse_max": m["rel_rmse_max"], "cost": m["cost"], "physics_cost": pc,
+               "speedup": m.get("speedup"), "wall_seconds": time.time() - t0}
+        _write(rec_path, rec)
+        print(f"{name} {tag}:{i} {sc.rows}x{sc.cols} stable {r.stable_steps}/"
+              f"{args.horizon} rel@1k {_f(m['rel_rmse_at'].get('1000'))} rel@10k "
+              f"{_f(m['rel_rmse_at'].get('10000'))} speedup {_f(m.get('speedup'))} "
+              f"({time.time() - t0:.0f} s)", flush=True)
 
 
 def run_cost(args) -> None:
     """Cost only: per (model, scene), the best of `--repeats` rollouts of `--cost-steps` steps
     (the engine's own `cost`), each next to a run of the compiled solver on the scene
     (`metrics.physics_cost`, itself best of 3), so load on a shared machine hits both."""
-    from factory.shards import Dataset
-    from learn.forcenet import config_splits
     from rollout.engine import rollout
     from rollout.metrics import physics_cost
-    from rollout.models import load_rollout_model
 
-    ds = Dataset(args.dataset)
-    tag = args.tag or Path(args.dataset).name
-    scenes = args.scenes or config_splits(ds)[args.split]
-    if args.max_scenes:
-        scenes = scenes[:args.max_scenes]
-    for item in args.model:
-        name, _, spec = item.partition("=")
-        model = load_rollout_model(spec or name)
-        for i in scenes:
-            p = args.out / "cost" / name / f"{tag}-{i}.json"
-            if p.is_file():
-                continue
-            sd = ds.read_scene(i)
-            best_m, best_p = float("inf"), float("inf")
-            for _ in range(args.repeats):
-                r = rollout(model, sd, 0, args.cost_steps, every=0, keep_frames=False)
-                best_m = min(best_m, r.cost)
-                best_p = min(best_p, physics_cost(sd.scene, args.cost_steps))
-            sc = sd.scene
-            _write(p, {"model": name, "dataset": tag, "scene": int(i), "size": [sc.rows, sc.cols],
-                       "substeps": sc.substeps, "cost": best_m, "physics_cost": best_p,
-                       "ratio": best_m / best_p, "steps": args.cost_steps,
-                       "repeats": args.repeats})
-            print(f"cost {name} {tag}:{i} {sc.rows}x{sc.cols} x{sc.substeps}: "
-                  f"{best_m / best_p:.2f} x the compiled solver", flush=True)
+    ds, tag, pairs = _pairs(args)
+    for name, _spec, model, i in pairs:
+        p = args.out / "cost" / name / f"{tag}-{i}.json"
+        if p.is_file():
+            continue
+        sd = ds.read_scene(i)
+        best_m, best_p = float("inf"), float("inf")
+        for _ in range(args.repeats):
+            r = rollout(model, sd, 0, args.cost_steps, every=0, keep_frames=False)
+            best_m = min(best_m, r.cost)
+            best_p = min(best_p, physics_cost(sd.scene, args.cost_steps))
+        sc = sd.scene
+        _write(p, {"model": name, "dataset": tag, "scene": int(i), "size": [sc.rows, sc.cols],
+                   "substeps": sc.substeps, "cost": best_m, "physics_cost": best_p,
+                   "ratio": best_m / best_p, "steps": args.cost_steps,
+                   "repeats": args.repeats})
+        print(f"cost {name} {tag}:{i} {sc.rows}x{sc.cols} x{sc.substeps}: "
+              f"{best_m / best_p:.2f} x the compiled solver", flush=True)
 
 
 def cost_summary(out: Path) -> dict:

@@ -86,7 +86,7 @@ from factory import cloth
 from factory.scene import Scene
 from factory.solver import from_soa, pack_params, to_soa, wind_velocity
 from learn.forcenet_kernel import ACTIVATIONS, buffers, forcenet_accel, forward_rows
-from learn.mlp import _flat, _read_checkpoint, _Reducer, _unflat_, _write_checkpoint, build_net
+from learn.mlp import _flat, _Reducer, _resume_checkpoint, _unflat_, _write_checkpoint, build_net
 
 N_FAMILIES = len(cloth.FAMILIES)
 MATERIAL_NAMES = ("spacing", "mass", "k_struct/m", "k_shear/m", "k_bend/m",
@@ -488,14 +488,8 @@ class ForceNet:
         start_epoch, history = 0, []
         reducer = _Reducer(comm, self.backend)
         try:
-            state = _read_checkpoint(ckpt, comm)
+            state = _resume_checkpoint(ckpt, comm, fingerprint, nets, opt)
             if state is not None:
-                if state["fingerprint"] != fingerprint:
-                    raise ValueError(
-                        f"checkpoint {ckpt} belongs to another training run (different data, "
-                        "stats or hyper-parameters); delete it or train into another --out")
-                nets.load_state_dict(state["model"])
-                opt.load_state_dict(state["optimizer"])
                 start_epoch, history = int(state["epoch"]) + 1, list(state["history"])
             with torch.no_grad():  # identical start on every rank
                 flat = reducer.broadcast_(_flat([p.data for p in params]))
@@ -656,9 +650,10 @@ class ForceNet:
                 head.weight += delta[:N_MATERIAL][None]
                 head.bias += delta[N_MATERIAL:]
 
-    def _family_fields(self, nets: nn.ModuleList, blk: SceneStates, idx: np.ndarray
-                       ) -> torch.Tensor:
-        """The acceleration fields `(3 N, 6)` of each family's elastic and damping terms."""
+    def _block_pairs(self, blk: SceneStates, idx: np.ndarray):
+        """The states `idx` of one block flattened `(3 N)`-wise: positions `(N, 3)`, the
+        material input `(1, M)` and per family the pair ends I, J, unit vectors, standardised
+        stretches and stretch rates (what the least-squares rounds build their columns on)."""
         e_mean, e_std = self._stats_tensors()
         pairs = _pairs_cached(blk.scene)
         V = blk.x.shape[1]
@@ -666,15 +661,24 @@ class ForceNet:
         Vv = torch.from_numpy(blk.v[idx].reshape(-1, 3))
         z = torch.from_numpy(self.material_z(blk.scene))[None]
         base = V * np.arange(len(idx))[:, None]
-        cols = [None] * (2 * N_FAMILIES)
-        for k, net in enumerate(nets):
+        fam = []
+        for k in range(N_FAMILIES):
             I = torch.from_numpy((base + pairs.i[k]).ravel())
             J = torch.from_numpy((base + pairs.j[k]).ravel())
             d = X[J] - X[I]
             l = torch.linalg.vector_norm(d, dim=1)
             u = d / l[:, None]
             e_hat = (l / pairs.rest[k] - 1.0 - e_mean[k]) / e_std[k]
-            s = ((Vv[J] - Vv[I]) * u).sum(dim=1)
+            fam.append((I, J, u, e_hat, ((Vv[J] - Vv[I]) * u).sum(dim=1)))
+        return X, z, fam
+
+    def _family_fields(self, nets: nn.ModuleList, blk: SceneStates, idx: np.ndarray
+                       ) -> torch.Tensor:
+        """The acceleration fields `(3 N, 6)` of each family's elastic and damping terms."""
+        X, z, fam = self._block_pairs(blk, idx)
+        cols = [None] * (2 * N_FAMILIES)
+        for k, net in enumerate(nets):
+            I, J, u, e_hat, s = fam[k]
             grp = torch.zeros(e_hat.numel(), dtype=torch.long)
             f_all = net(e_hat, s, z, grp, self._e0_hat(k))
             f_d = torch.exp(net.damp_head(z)[0, 0]) * s
@@ -726,23 +730,11 @@ class ForceNet:
         """Design columns of the output layers `(3 N, families x (W [+1]))` for a batch and
         the part of the prediction that does not depend on them (the damping)."""
         W = int(self.hidden)
-        e_mean, e_std = self._stats_tensors()
         blk, idx = batch[0]
-        pairs = _pairs_cached(blk.scene)
-        V = blk.x.shape[1]
-        X = torch.from_numpy(blk.x[idx].reshape(-1, 3))
-        Vv = torch.from_numpy(blk.v[idx].reshape(-1, 3))
-        z = torch.from_numpy(self.material_z(blk.scene))[None]
-        base = V * np.arange(len(idx))[:, None]
+        X, z, fam = self._block_pairs(blk, idx)
         cols, rest = [], torch.zeros_like(X)
         for k, net in enumerate(nets):
-            I = torch.from_numpy((base + pairs.i[k]).ravel())
-            J = torch.from_numpy((base + pairs.j[k]).ravel())
-            d = X[J] - X[I]
-            l = torch.linalg.vector_norm(d, dim=1)
-            u = d / l[:, None]
-            e_hat = (l / pairs.rest[k] - 1.0 - e_mean[k]) / e_std[k]
-            s = ((Vv[J] - Vv[I]) * u).sum(dim=1)
+            I, J, u, e_hat, s = fam[k]
             hid = net.body[:-1]
             zp = z.expand(e_hat.numel(), N_MATERIAL)
             H = hid(torch.cat([e_hat[:, None], zp], 1) if net.material_body else e_hat[:, None])

@@ -208,14 +208,8 @@ class MLPRegressor:
         start_epoch, history = 0, []
         reducer = _Reducer(comm, self.backend)
         try:
-            state = _read_checkpoint(ckpt, comm)
+            state = _resume_checkpoint(ckpt, comm, fingerprint, net, opt)
             if state is not None:
-                if state["fingerprint"] != fingerprint:
-                    raise ValueError(
-                        f"checkpoint {ckpt} belongs to another training run (different data, "
-                        "stats or hyper-parameters); delete it or train into another --out")
-                net.load_state_dict(state["model"])
-                opt.load_state_dict(state["optimizer"])
                 start_epoch, history = int(state["epoch"]) + 1, list(state["history"])
             with torch.no_grad():  # identical start on every rank, whatever the seeding did
                 flat = reducer.broadcast_(_flat([p.data for p in params]))
@@ -333,6 +327,22 @@ def _read_checkpoint(path: Path | None, comm) -> dict | None:
     except Exception as exc:
         raise ValueError(f"checkpoint {path} is unreadable ({type(exc).__name__}: {exc}); "
                          "delete it to start afresh") from None
+
+
+def _resume_checkpoint(path: Path | None, comm, fingerprint: str, net, opt,
+                       differs: str = "different data, stats or hyper-parameters"
+                       ) -> dict | None:
+    """This run's checkpoint loaded into `net` and `opt` (its whole state returned, or None
+    if there is none); a checkpoint of another run (`fingerprint`) is refused by name."""
+    state = _read_checkpoint(path, comm)
+    if state is None:
+        return None
+    if state["fingerprint"] != fingerprint:
+        raise ValueError(f"checkpoint {path} belongs to another training run ({differs}); "
+                         "delete it or train into another --out")
+    net.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    return state
 
 
 def _write_checkpoint(path: Path, comm, state: dict) -> None:

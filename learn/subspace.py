@@ -432,21 +432,16 @@ class SubspaceModel:
         n_val = len(val) if comm is None else comm.allreduce(len(val))
         fingerprint = self._fingerprint(n_in, self._n_out())
         ckpt = None if ckdir is None else ckdir / CHECKPOINT_NAME
-        from learn.mlp import _read_checkpoint, _write_checkpoint
+        from learn.mlp import _resume_checkpoint, _write_checkpoint
 
         history: list[dict] = []
         start, best = 0, (math.inf, -1, None)
         total = int(self.epochs) + int(self.unroll_epochs)
         reducer = _Reducer(comm, self.backend)
         try:
-            state = _read_checkpoint(ckpt, comm)
+            state = _resume_checkpoint(ckpt, comm, fingerprint, net, opt,
+                                       "different data, basis or settings")
             if state is not None:
-                if state["fingerprint"] != fingerprint:
-                    raise ValueError(f"checkpoint {ckpt} belongs to another training run "
-                                     "(different data, basis or settings); delete it or train "
-                                     "into another --out")
-                net.load_state_dict(state["model"])
-                opt.load_state_dict(state["optimizer"])
                 start = int(state["epoch"]) + 1
                 history = json.loads(state["history"])
                 if int(state["best_epoch"]) >= 0:

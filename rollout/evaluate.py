@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from swatch import signals
-from swatch.atomic import clear_stale_temporaries, write_bytes_atomic, write_json_atomic
+from swatch.atomic import write_bytes_atomic, write_json_atomic
 from swatch.errors import EXPECTED_ERRORS
 from swatch.mpi import abort_on_error, collective_error, dynamic_items, rank_env_threads, world
 from swatch.progress import SharedProgress
@@ -288,7 +288,6 @@ class Store:
         return doc.get("record")
 
     def write(self, path: Path, fp: dict, record: dict) -> None:
-        clear_stale_temporaries(path)  # a killed run's; one rank owns a pair
         write_json_atomic(path, {"fingerprint": fp, "record": record})
 
 
@@ -546,6 +545,11 @@ def evaluate(plan: Plan, out: Path, comm, progress: bool = True) -> dict | None:
     """The whole evaluation on `comm`; returns evaluation.json's content on rank 0."""
     t0 = time.perf_counter()
     store = Store(out)
+    if comm.Get_rank() == 0:  # a killed run's half-written records; nobody writes yet
+        for sub in ("records", "frames"):
+            for stale in (Path(out) / sub).glob("*/.*.tmp"):
+                stale.unlink(missing_ok=True)
+    comm.Barrier()
     _one_thread()
     nm, ns = len(plan.methods), len(plan.refs)
     order = _work_order(plan, [(mi, si) for mi in range(nm) for si in range(ns)], False)

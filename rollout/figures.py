@@ -273,8 +273,18 @@ def error_vs_step(ev: Evaluation, path: Path) -> dict:
 
 # ---------------------------------------------------------------------------- 3
 def _vertex_ticks(ax, lo: float, hi: float) -> None:
-    """Readable ticks on a log axis of vertex counts (1-2-5 values inside the range)."""
-    ticks = [m * 10 ** e for e in range(0, 7) for m in (1, 2, 5) if lo <= m * 10 ** e <= hi]
+    """Readable ticks on a log x axis (vertex counts, weights): decades over two decades or
+    more, 1-2-5 values inside a narrower range, finer steps or three log-spaced values when
+    it spans less than that; the
+    minor labels (which overprint on a range under a decade) are dropped."""
+    ticks: list[float] = []
+    wide = lo > 0 and hi / lo >= 100  # two decades or more: decades only, or labels collide
+    for steps in (((1,),) if wide else ((1, 2, 5), (1, 1.5, 2, 3, 5, 7))):
+        ticks = [m * 10 ** e for e in range(0, 10) for m in steps if lo <= m * 10 ** e <= hi]
+        if len(ticks) >= 2:
+            break
+    if len(ticks) < 2 and 0 < lo < hi:
+        ticks = [float(f"{t:.2g}") for t in np.geomspace(lo, hi, 5)[1:-1]]
     if len(ticks) >= 2:
         ax.set_xticks(ticks)
         ax.set_xticklabels([f"{t:g}" for t in ticks])
@@ -432,6 +442,7 @@ def capacity_sweep(ev: Evaluation, path: Path, at: int = 1000) -> dict:
     for ax in (a1, a2):
         ax.set_xscale("log")
         ax.set_yscale("log")
+        _vertex_ticks(ax, *ax.get_xlim())
         ax.set_xlabel(f"capacity ({unit})")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import math
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -146,9 +147,9 @@ def error_on_cloth(ev: Evaluation, path: Path, key: tuple[str, int],
         cax = fig.add_axes([0.89, 0.15, 0.02, 0.7])
         fig.colorbar(im, cax=cax, label="per-vertex error (mm)")
     p = ev.scenes[key]["params"]
-    fig.suptitle(f"Per-vertex error on the cloth grid (row down, column across): scene "
-                 f"{key[0]}-{key[1]:06d}, {rows}x{cols}, {p['pin']}, wind {p['wind']}",
-                 fontsize=10)
+    fig.suptitle(textwrap.fill(f"Per-vertex error on the cloth grid (row down, column "
+                               f"across): scene {key[0]}-{key[1]:06d}, {rows}x{cols}, "
+                               f"{p['pin']}, wind {p['wind']}", 80), fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)

@@ -183,9 +183,12 @@ def test_killed_evaluation_resumes_to_the_same_result(setup, full, tmp_path):
     recs = sorted((out / "records").rglob("*.json"))
     assert recs
     recs[0].write_text('{"fingerprint": {')
+    # and a record killed mid-write leaves a hidden temporary, which the rerun clears
+    (recs[0].parent / f".{recs[0].name}.k1ll3d.tmp").write_text('{"fin')
     assert evaluate.main(args(setup, out)) == 0
     doc = json.loads((out / "evaluation.json").read_text())
     assert strip_timing(doc) == strip_timing(full)
+    assert not list((out / "records").rglob(".*.tmp"))
 
 
 def test_sigterm_stops_a_two_rank_evaluation_that_resumes_to_the_same_result(setup, full,
