@@ -293,6 +293,9 @@ def cmd_stability(args) -> int:
     out = Path(args.out)
     res = json.loads(out.read_text()) if out.is_file() else {"model": args.model,
                                                               "steps": args.steps, "scenes": {}}
+    if (res.get("model"), res.get("steps")) != (args.model, args.steps):
+        raise SystemExit(f"{out}: holds {res.get('steps')} steps of {res.get('model')}, not "
+                         f"{args.steps} of {args.model}: choose another --out")
     for i in ds.scene_indices[:args.scenes] if args.scenes else ds.scene_indices:
         if str(i) in res["scenes"]:
             continue

@@ -7,11 +7,15 @@
 #    from another seed (32 and 24), on 2 ranks;
 # 2. train the base model of each family and the 32x32 capacity sweep (components, K, width,
 #    the state), one rank each (the machine is shared);
+# 2b. derive the strain-band variants (`swatch derive`: the same weights, the rollout keeps the
+#    decoded cloth's springs within 1 +- eps of rest every M evaluations, at most S sweeps;
+#    named b<eps in %>-e<M>-s<S>; docs/subspace.md, "The strain band");
 # 3. evaluate every model beside the physics baselines on the held-out scenes with
 #    `swatch evaluate` (1,000 steps on 16 scenes, 100,000 beside the truth on the first 2;
 #    the 64x64 family: 8 scenes, 1 long) and draw each family's report (docs/report-family-*);
-# 4. 100,000 steps on every held-out scene without the truth (jobs/subspace.py stability)
-#    and ten simulated hours on one held-out scene (long), stopping where the model fails.
+# 4. 100,000 steps on every held-out scene beside the truth (jobs/subspace.py stability)
+#    and ten simulated hours on one held-out scene without it (long), stopping where the
+#    model fails: the band model of each family and, on 32x32, the model without the band.
 # Every stage resumes: a finished dataset or model directory is kept, the evaluation computes
 # only missing (scene, method) pairs, the stability runs only missing scenes.
 set -euo pipefail
@@ -49,6 +53,9 @@ train s64 "$DATA/family-64" --components 64 --k-steps 50 --basis-stride 2 "${REC
 # the stability recipe of the best 32x32 model: windows of 16, noise 0.03, 40 unrolled epochs
 train s32-u16 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03
+# ... the same recipe on 64x64
+train s64-u16 "$DATA/family-64" --components 64 --k-steps 50 --basis-stride 2 \
+  "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 --basis-cache "$OUT/basis-cache"
 # ... and two DAgger rounds in the reduced space after it (every 8th train scene)
 train s32-u16-dagger "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 \
@@ -63,25 +70,54 @@ train s32-h64 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
 train s32-h128 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
   "${RECIPE[@]}" --hidden 128
 
+derive() {  # derive SOURCE EPS EVERY SWEEPS: OUT/models/SOURCE-b<eps%>-e<EVERY>-s<SWEEPS>
+  local src=$1 eps=$2 every=$3 sweeps=$4 tag
+  tag=$("$BIN/python" -c "print(f'{100 * $eps:g}'.replace('0.', '0'))")
+  local name="$src-b$tag-e$every-s$sweeps"
+  [ -f "$OUT/models/$name/model.json" ] && { echo "$OUT/models/$name"; return 0; }
+  "$BIN/python" -m swatch derive "$OUT/models/$src" --out "$OUT/models/$name" \
+    --project-strain "$eps" --project-every "$every" --project-sweeps "$sweeps" >&2
+  echo "$OUT/models/$name"
+}
+BAND32=()
+for v in "0.01 1 10" "0.01 2 4" "0.01 8 4" "0.003 2 4" "0.003 8 4"; do
+  # shellcheck disable=SC2086
+  BAND32+=("$(derive s32-u16 $v)")
+done
+BAND64=()
+for src in s64 s64-u16; do
+  for v in "0.01 1 10" "0.01 8 4" "0.003 2 4"; do
+    # shellcheck disable=SC2086
+    BAND64+=("$(derive $src $v)")
+  done
+done
+BAND64+=("$(derive s64-u16 0.01 2 4)")
+
 EVAL=(timeout 14400 "${MPI[@]}" evaluate --steps 1000 --long 100000 --split all --no-progress)
 SWEEP=()
 for m in s32 s32-u16 s32-u16-dagger s32-c16 s32-c32 s32-c128 s32-k20 s32-k100 s32-h64 s32-h128; do
   [ -f "$OUT/models/$m/model.json" ] && SWEEP+=("$OUT/models/$m")
 done
 "${EVAL[@]}" "${SWEEP[@]}" baselines physics-coarse:8 --dataset "$DATA/family-32-heldout" \
-  --out "$OUT/eval-s32" --long-scenes 2 --max-scenes 16
-"${EVAL[@]}" "$OUT/models/s64" baselines physics-coarse:8 physics-coarse:16 \
+  "${BAND32[@]}" --out "$OUT/eval-s32" --long-scenes 2 --max-scenes 16
+"${EVAL[@]}" "$OUT/models/s64" "$OUT/models/s64-u16" "${BAND64[@]}" baselines physics-coarse:8 physics-coarse:16 \
   --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64" --long-scenes 1 --max-scenes 8
 for f in 32 64; do
   "$BIN/python" -m swatch report "$OUT/eval-s$f" --out "docs/report-family-$f" \
     --command "bash jobs/subspace.sh $OUT" --notes "jobs/report_notes_family.md"
 done
-timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-32-heldout" \
-  --model "$OUT/models/s32-u16" --steps 100000 --out "$OUT/stability-32.json"
-timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-64-heldout" \
-  --model "$OUT/models/s64" --steps 100000 --out "$OUT/stability-64.json"
-for f in 32 64; do
-  [ -f "$OUT/long-$f.json" ] || timeout 14400 "$BIN/python" jobs/subspace.py long \
-    --heldout "$DATA/family-$f-heldout" --model "$OUT/models/s$([ $f = 32 ] && echo 32-u16 || echo 64)" --scene 0 --hours 10 \
-    --out "$OUT/long-$f.json"
-done
+stability() {  # stability FAMILY MODEL TAG
+  timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-$1-heldout" \
+    --model "$OUT/models/$2" --steps 100000 --out "$OUT/stability-$3.json"
+}
+long() {  # long FAMILY MODEL TAG
+  [ -f "$OUT/long-$3.json" ] || timeout 14400 "$BIN/python" jobs/subspace.py long \
+    --heldout "$DATA/family-$1-heldout" --model "$OUT/models/$2" --scene 0 --hours 10 \
+    --out "$OUT/long-$3.json"
+}
+stability 32 s32-u16 32
+stability 32 s32-u16-b1-e8-s4 32-band
+stability 64 s64-u16-b1-e2-s4 64-band
+long 32 s32-u16 32
+long 32 s32-u16-b1-e8-s4 32-band
+long 64 s64-u16-b1-e2-s4 64-band

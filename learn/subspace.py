@@ -29,6 +29,12 @@ epoch, every global batch the same windows for any rank count, gradients summed 
 - after every epoch the val scenes are rolled out in the reduced space over their whole
   stored horizon (no physics needed) and the epoch with the lowest mean val error is kept.
 
+Rollout-only parameters (`ROLLOUT_PARAMS`, changed without retraining by `swatch derive`):
+`project_strain` eps, `project_every` M, `project_sweeps` S keep the decoded cloth's
+structural and shear springs within 1 +- eps of rest every M evaluations (at most S
+Gauss-Seidel sweeps, then the positions are re-encoded; `rollout.strain_band`): the
+state-space bound that keeps the model stable where training alone did not.
+
 Inference runs in numpy float32 (measured: a 3x256 MLP on one vector takes 22 us in numpy
 against 50 us through torch's per-call overhead); training in torch float32.
 """
@@ -58,6 +64,9 @@ BASIS_CHECKPOINT = "basis.npz"
 STATES = ("velocity", "history")
 #: components a shared basis cache keeps (models truncate it)
 CACHE_COMPONENTS = 256
+#: parameters of the rollout only (`rollout.strain_band`): training ignores them, so a trained
+#: model takes other values without retraining (`swatch derive`)
+ROLLOUT_PARAMS = ("project_strain", "project_every", "project_sweeps")
 
 
 def state_rows(state: str, q: np.ndarray, qd: np.ndarray, k: int) -> np.ndarray:
@@ -103,7 +112,8 @@ class SubspaceModel:
                  dagger_rounds: int = 0, dagger_horizon: int = 20000,
                  dagger_every: int = 1000, dagger_window: int = 4, dagger_epochs: int = 10,
                  dagger_scene_stride: int = 4, dagger_max_stretch: float = 2.0,
-                 seed: int = 0, backend: str = "mpi"):
+                 project_strain: float | None = None, project_every: int = 1,
+                 project_sweeps: int = 10, seed: int = 0, backend: str = "mpi"):
         self.n_components = n_components
         self.energy = energy
         self.k_steps = k_steps
@@ -132,6 +142,9 @@ class SubspaceModel:
         self.dagger_epochs = dagger_epochs
         self.dagger_scene_stride = dagger_scene_stride
         self.dagger_max_stretch = dagger_max_stretch
+        self.project_strain = project_strain
+        self.project_every = project_every
+        self.project_sweeps = project_sweeps
         self.seed = seed
         self.backend = backend
 
@@ -140,10 +153,32 @@ class SubspaceModel:
                "unroll_epochs", "noise", "clip", "sample_stride", "basis_stride",
                "basis_method", "velocity_weight", "component_weight", "dagger_rounds",
                "dagger_horizon", "dagger_every", "dagger_window", "dagger_epochs",
-               "dagger_scene_stride", "dagger_max_stretch", "seed", "backend")
+               "dagger_scene_stride", "dagger_max_stretch", "project_strain", "project_every",
+               "project_sweeps", "seed", "backend")
 
     def get_params(self) -> dict:
         return {k: getattr(self, k) for k in self._PARAMS}
+
+    def set_params(self, **params) -> SubspaceModel:
+        for k, v in params.items():
+            if k not in self._PARAMS:
+                raise ValueError(f"subspace: no parameter {k!r}")
+            setattr(self, k, v)
+        return self
+
+    def check_projection(self) -> None:
+        """A clear error for a strain band the rollout cannot apply."""
+        if self.project_strain is None:
+            return
+        if not 0.0 < float(self.project_strain) < 1.0:
+            raise ValueError(f"subspace: project_strain must be in (0, 1) (a strain, e.g. "
+                             f"0.01), got {self.project_strain!r}")
+        if int(self.project_every) < 1 or int(self.project_sweeps) < 1:
+            raise ValueError(f"subspace: project_every and project_sweeps must be >= 1, got "
+                             f"{self.project_every!r}, {self.project_sweeps!r}")
+        if self.state != "velocity":
+            raise ValueError("subspace: the strain band (project_strain) re-encodes positions "
+                             "and needs --state velocity")
 
     def _check(self, save_every: int) -> int:
         """K in saved frames; a clear error when save_every does not divide K."""
@@ -169,6 +204,7 @@ class SubspaceModel:
                 raise ValueError(f"subspace: {name} must be >= 0, got {getattr(self, name)!r}")
         if int(self.epochs) + int(self.unroll_epochs) < 1:
             raise ValueError("subspace: epochs + unroll_epochs must be >= 1")
+        self.check_projection()
         if not self.lr > 0 or self.noise < 0 or (self.unroll_lr is not None
                                                   and not self.unroll_lr > 0):
             raise ValueError(f"subspace: need lr > 0, unroll_lr > 0 and noise >= 0, got "
@@ -654,7 +690,8 @@ class SubspaceModel:
         return {"val_rel_rmse_mean": float(tot[1] / n), "val_rel_rmse_1000": float(tot[2] / n)}
 
     def _fingerprint(self, n_in: int, n_out: int) -> str:
-        h = hashlib.sha256(json.dumps([self.get_params(), n_in, n_out, self.constants_,
+        trained = {k: v for k, v in self.get_params().items() if k not in ROLLOUT_PARAMS}
+        h = hashlib.sha256(json.dumps([trained, n_in, n_out, self.constants_,
                                        self.time_inputs_], sort_keys=True,
                                       default=str).encode())
         for a in (self.basis_.components_, self.s_mean_, self.s_std_, self.d_mean_,

@@ -96,10 +96,11 @@ def speed_accuracy(ev: Evaluation, path: Path, at: int = 1000) -> dict:
     at = min(at, ev.settings["steps"])
     st = style(ev)
     tags = ev.datasets
-    fig, axes = plt.subplots(1, len(tags), figsize=(7.0 * len(tags), 8.2), squeeze=False)
+    fig, axes = plt.subplots(2, len(tags), figsize=(7.0 * len(tags), 14.0), squeeze=False,
+                             gridspec_kw={"height_ratios": [1.45, 1.0]})
     drawn = 0
     fronts = {}
-    for ax, tag in zip(axes[0], tags, strict=True):
+    for ax, zax, tag in zip(axes[0], axes[1], tags, strict=True):
         pts, errs_pos = {}, []
         for name in ev.method_names:
             s = evaldata.summary(ev, name, tag, at)
@@ -182,11 +183,50 @@ def speed_accuracy(ev: Evaluation, path: Path, at: int = 1000) -> dict:
         ax.grid(True, which="major", alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2,
                   frameon=False)
+        _front_zoom(zax, pts, front, st, at)
     fig.suptitle(f"Speed against accuracy at step {at}\nlines: the reference and its "
                  "larger-dt / coarse-grid baselines; green: the Pareto front", fontsize=11)
     fig.tight_layout()
     _save(fig, path)
     return {"points": drawn, "front": fronts}
+
+
+def _front_zoom(ax, pts: dict, front: list[str], st: dict, at: int) -> None:
+    """The region of the Pareto front on a linear error axis: every method that did not fail
+    with a median error up to 1.5x the front's largest (at most twice the front's median, so
+    one poor member does not stretch it): the crowded corner of the log plot."""
+    errs = [pts[n]["error_median"] for n in front if pts[n]["error_median"]]
+    if not errs:
+        ax.text(0.5, 0.5, "the front is the reference alone: nothing to zoom on",
+                ha="center", va="center", transform=ax.transAxes, fontsize=9)
+        ax.set_axis_off()
+        return
+    top = min(1.5 * max(errs), 2.0 * float(np.median(errs)))
+    shown = sorted((s["speedup_median"], n) for n, s in pts.items()
+                   if s["speedup_median"] and s["error_median"] not in (None, FAILED)
+                   and 0 < s["error_median"] <= top)
+    fx = [pts[n]["speedup_median"] for n in front if pts[n]["error_median"]]
+    fy = [100 * pts[n]["error_median"] for n in front if pts[n]["error_median"]]
+    ax.plot(fx, fy, "-", color="green", lw=7, alpha=0.2, zorder=0, solid_capstyle="round")
+    for k, (x, name) in enumerate(shown):
+        y = 100 * pts[name]["error_median"]
+        sty = st[name]
+        ax.scatter([x], [y], marker=sty["marker"], s=70, color=sty["color"],
+                   edgecolor="black", linewidth=0.6, zorder=5,
+                   label=f"{k + 1}: {name} ({y:.2f}%, {x:.3g}x)")
+        ax.annotate(str(k + 1), (x, y), textcoords="offset points", fontsize=8,
+                    xytext=(5, 4 if k % 2 == 0 else -11))
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2,
+              frameon=False, title="numbered by speedup", title_fontsize=7)
+    ax.set_xscale("log")
+    lo = min(x for x, _ in shown)
+    hi = max(x for x, _ in shown)
+    ax.set_xlim(lo / 1.5, hi * 3.0)
+    ax.set_xlabel("speedup over the reference solver (median over scenes)")
+    ax.set_ylabel(f"rel_rmse at step {at}, % (median over scenes)")
+    ax.set_title(f"zoom on the front: every method up to {100 * top:.2g}% (1.5x the front's "
+                 "largest error, at most 2x its median); green: the front", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
 
 
 # ---------------------------------------------------------------------------- 2
@@ -404,32 +444,43 @@ def capacity_sweep(ev: Evaluation, path: Path, at: int = 1000) -> dict:
     for fam, members in sorted(fams.items()):
         members.sort()
         for ti, tag in enumerate(ev.datasets):
-            xs, es, cs, fx = [], [], [], []
+            rows = []  # (x, plotted error, cost, name, failed)
             for x, n in members:
                 s = evaldata.summary(ev, n, tag, at)
                 if not s["n"]:
                     continue
                 e = s["error_median"]
-                if e is None or e == FAILED:
-                    fx.append(x)
-                    es.append(FAIL_Y)
-                else:
-                    es.append(max(e, 1e-9))
-                xs.append(x)
-                cs.append(s["cost_median"])
-            if not xs:
+                failed = e is None or e == FAILED
+                rows.append((x, FAIL_Y if failed else max(e, 1e-9), s["cost_median"], n,
+                             failed))
+            if not rows:
                 continue
+            # several recipes at one capacity (or the same weights with another rollout
+            # setting): the line joins the most accurate at each capacity, the rest hollow
+            best: dict[float, tuple] = {}
+            for r in rows:
+                if r[0] not in best or r[1] < best[r[0]][1]:
+                    best[r[0]] = r
+            line = [best[x] for x in sorted(best)]
+            rest = [r for r in rows if best[r[0]] is not r]
+            xs, es, cs = ([r[i] for r in line] for i in range(3))
             c = st[members[-1][1]]["color"]
             ls = styles[ti % len(styles)]
             a1.plot(xs, es, ls, marker="o", color=c, label=f"{fam} ({tag})")
+            a2.plot(xs, cs, ls, marker="o", color=c, label=f"{fam} ({tag})")
+            fx = [r[0] for r in line if r[4]]
             if fx:
                 a1.scatter(fx, [FAIL_Y] * len(fx), marker="X", s=90, color=c,
                            edgecolor="black", zorder=4)
-            a2.plot(xs, cs, ls, marker="o", color=c, label=f"{fam} ({tag})")
-            for x, n in members:
-                if x in xs:
-                    a1.annotate(n, (x, es[xs.index(x)]), textcoords="offset points",
-                                xytext=(4, 4), fontsize=7)
+            if rest:
+                a1.scatter([r[0] for r in rest], [r[1] for r in rest], s=40,
+                           facecolors="none", edgecolors=c, zorder=3)
+                a2.scatter([r[0] for r in rest], [r[2] for r in rest], s=40,
+                           facecolors="none", edgecolors=c, zorder=3)
+            for r in line:
+                more = sum(1 for q in rest if q[0] == r[0])
+                a1.annotate(r[3] + (f" (+{more} hollow)" if more else ""), (r[0], r[1]),
+                            textcoords="offset points", xytext=(4, 4), fontsize=7)
             lines += 1
     ref = [evaldata.summary(ev, "physics", t, at)["cost_median"] for t in ev.datasets
            if "physics" in ev.methods]
@@ -450,7 +501,9 @@ def capacity_sweep(ev: Evaluation, path: Path, at: int = 1000) -> dict:
     a2.set_ylabel("cost (CPU s per simulated s, median)")
     a1.set_title("error against capacity", fontsize=10)
     a2.set_title("cost against capacity", fontsize=10)
-    fig.suptitle("Capacity sweep per model family", fontsize=11)
+    fig.suptitle("Capacity sweep per model family (lines: the most accurate member at each "
+                 "capacity; hollow: other recipes or rollout settings at that capacity)",
+                 fontsize=10)
     fig.tight_layout()
     _save(fig, path)
     return {"lines": lines, "families": sorted(fams)}

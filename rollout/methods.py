@@ -136,6 +136,9 @@ def model_capacity(meta: dict) -> dict:
         cap.update(c)
         if "parameters" in c and "n_weights" not in c:
             cap["n_weights"] = int(c["parameters"])
+        if p.get("project_strain") is not None:  # the strain band: eps / every / sweeps
+            cap["band"] = (f"{float(p['project_strain']):g}/{int(p.get('project_every', 1))}"
+                           f"/{int(p.get('project_sweeps', 10))}")
     return cap
 
 
@@ -144,6 +147,8 @@ def model_family(meta: dict) -> str:
     kind = str(meta.get("kind", "learned"))
     if kind == "spring" and not (meta.get("basis") or {}).get("material", True):
         return "spring-blind"
+    if kind == "subspace" and (meta.get("params") or {}).get("project_strain") is not None:
+        return "subspace-band"  # the same weights as its source: another line, not a capacity
     return kind
 
 

@@ -12,6 +12,10 @@ like any model and get the same `RolloutResult`:
   stability checks and the VTK frames; a viewer decodes only the frames it shows, so the cost
   at a display rate is reported too (`cost_at_fps`: 60 fps decodes every 16-17 steps at
   dt = 1 ms) from the measured time of one such decode;
+- with the model's strain band on (`project_strain`, set at training or by `swatch derive`),
+  every `project_every`-th key frame is projected into the band (`rollout.strain_band`) and
+  its positions re-encoded, so the reduced state cannot drift into torn or shrunken cloth;
+  the projection and the decode it needs are part of the model's timed step;
 - pinned vertices follow their script exactly: the basis holds free vertices only, in the pin
   frame, and the pins are placed at the times the solver places them (bit for bit);
 - the truth is stepped beside it in float64 with the solver, and `rollout.metrics` judges
@@ -37,6 +41,7 @@ from learn.family import FamilyError, SceneInputs, check_family, pin_time
 from rollout import metrics
 from rollout.engine import RolloutResult, gt_max_stretch, start_state
 from rollout.models import RolloutModel
+from rollout.strain_band import StrainBand
 
 #: network evaluations between two clock readings (and rounds of checks)
 CHUNK_EVALS = 8
@@ -107,6 +112,20 @@ class BoundScene:
         self._inp[2 * self.C + 2 * n_t:] = self.c
         self._e = slice(2 * self.C, 2 * self.C + n_t)
         self._e1 = slice(2 * self.C + n_t, 2 * self.C + 2 * n_t)
+        #: the strain band (`rollout.strain_band`) every `project_every` evaluations, or None
+        self.band = None
+        if est.project_strain is not None:
+            est.check_projection()
+            self.band = StrainBand(scene.rows, scene.cols, scene.spacing, self.pinned,
+                                   float(est.project_strain), int(est.project_sweeps))
+            self.project_every = int(est.project_every)
+            # encode the positions straight from the whole cloth (zero rows at the pins):
+            # z_q = (x - s axis) @ Eq - eq
+            U = est.basis_.components_
+            sq = est.s_std_[:self.C]
+            self.Eq = np.zeros((3 * self.V, self.C), np.float32)
+            self.Eq[cols] = (U / sq[:, None]).T.astype(np.float32)
+            self.eq = ((U @ est.basis_.mean_ + est.s_mean_[:self.C]) / sq).astype(np.float64)
 
     def exo(self, t: float) -> np.ndarray:
         return self.est.standard_inputs(self.inputs.at(t))
@@ -132,6 +151,23 @@ class BoundScene:
         inp[self._e] = self.exo(t)
         inp[self._e1] = self.exo(t + self.K * self.scene.dt)
         return self.est.advance_out(z, self.est.net_out(inp))
+
+    def advance(self, z: np.ndarray, q: int, s0: int) -> tuple[np.ndarray, np.ndarray]:
+        """Model step q (0-based) of a run that starts at absolute step s0: one evaluation,
+        the decode of the key frame at its end and, on every `project_every`-th step, the
+        strain band on it with the positions re-encoded (velocity coordinates kept). Returns
+        (reduced state, key-frame positions `(V, 3)`): the model's whole cost per K steps."""
+        dt = self.scene.dt
+        z = self.step(z, (s0 + q * self.K) * dt)
+        step = s0 + (q + 1) * self.K
+        x = self.positions(z, step)
+        if self.band is not None and (q + 1) % self.project_every == 0:
+            self.band(x)
+            s, _ = self.inputs.handle(self.times(step)[1])
+            xr = (x - s * self.inputs.axis).astype(np.float32).reshape(-1)
+            z = z.copy()
+            z[:self.C] = xr @ self.Eq - self.eq
+        return z, x
 
     def times(self, step: int) -> tuple[float, float]:
         """(time of the pins, time of the frame) of the state after absolute step `step`: the
@@ -179,8 +215,13 @@ class SubspaceRollout(RolloutModel):
                         "vertex")
 
     def describe(self) -> dict:
+        band = None
+        if self.est.project_strain is not None:
+            band = {"eps": float(self.est.project_strain),
+                    "every": int(self.est.project_every),
+                    "sweeps": int(self.est.project_sweeps)}
         return {"name": self.name, "target": self.target, "k_steps": self.k_steps,
-                "capacity": self.meta.get("capacity"),
+                "capacity": self.meta.get("capacity"), "strain_band": band,
                 "decode": f"cost counts one decode per K = {self.k_steps} steps; metrics "
                           f"decode every step (linear interpolation of the reduced state)"}
 
@@ -204,6 +245,9 @@ def _warm_up(b: BoundScene, phys: Physics, x, v, t) -> None:
         z1 = b.step(z, t)
         b.positions(z1, 1)
         b.velocities(z1, 1)
+        if b.band is not None:
+            b.band(b.positions(z1, 1))
+            b.band.n_calls = b.band.n_sweeps = b.band.n_unconverged = 0
         phys.max_stretch(np.asarray(x, np.float64))
         Physics(b.scene).advance(np.array(x, np.float64), np.array(v, np.float64), t)
 
@@ -260,13 +304,21 @@ def rollout_subspace(model: SubspaceRollout, scene_data, start_frame: int = 0,
         keys = []
         # ---- the model's work: m evaluations, then one decode per evaluation
         with np.errstate(all="ignore"):
-            c0 = time.process_time()
-            for q in range(j, j + m):
-                zs.append(b.step(zs[-1], (s0 + q * K) * dt))
-            c1 = time.process_time()
-            for q in range(j, j + m):
-                keys.append(b.positions(zs[q - j + 1], s0 + (q + 1) * K))
-            c2 = time.process_time()
+            if b.band is None:  # evaluations, then the key decodes (a viewer skips those)
+                c0 = time.process_time()
+                for q in range(j, j + m):
+                    zs.append(b.step(zs[-1], (s0 + q * K) * dt))
+                c1 = time.process_time()
+                for q in range(j, j + m):
+                    keys.append(b.positions(zs[q - j + 1], s0 + (q + 1) * K))
+                c2 = time.process_time()
+            else:  # the band needs the key decode: it is part of the model's step
+                c0 = time.process_time()
+                for q in range(j, j + m):
+                    zq, xq = b.advance(zs[-1], q, s0)
+                    zs.append(zq)
+                    keys.append(xq)
+                c1 = c2 = time.process_time()
         cpu_eval += c1 - c0
         cpu_key += c2 - c1
         evals += m
@@ -362,8 +414,7 @@ def time_model(model: SubspaceRollout, scene_data, n_steps: int = 20000, repeats
             z = z0
             c0 = time.process_time()
             for q in range(n_models):
-                z = b.step(z, q * K * dt)
-                b.positions(z, (q + 1) * K)
+                z, _ = b.advance(z, q, 0)
             best_loop = min(best_loop, time.process_time() - c0)
             za, zb = z0, b.step(z0, 0.0)
             nf = min(n_models * K, 4000)
@@ -374,8 +425,8 @@ def time_model(model: SubspaceRollout, scene_data, n_steps: int = 20000, repeats
             best_frame = min(best_frame, (time.process_time() - c0) / nf)
     sim = n_models * K * dt
     c0 = time.process_time()
-    for q in range(min(n_models, 2000)):
-        z = b.step(z, q * K * dt)
+    for q in range(min(n_models, 2000)):  # with the band: its decode and projection too
+        z = b.step(z, q * K * dt) if b.band is None else b.advance(z, q, 0)[0]
     evals = (time.process_time() - c0) / min(n_models, 2000)
     return {"steps": n_models * K, "k_steps": K, "cost": best_loop / sim,
             "eval_us": 1e6 * evals, "frame_decode_us": 1e6 * best_frame,
@@ -446,11 +497,9 @@ def stability_run(model: SubspaceRollout, scene_data, n_steps: int, *, energy_ev
     smax, stop, done, cpu = 0.0, None, 0, 0.0
     e_lo, e_hi = (math.inf, -math.inf)
     for q in range(n_models):
-        t = q * K * dt
         c0 = time.process_time()
-        z = b.step(z, t)
+        z, xq = b.advance(z, q, 0)
         step = (q + 1) * K
-        xq = b.positions(z, step)
         cpu += time.process_time() - c0
         if not (np.isfinite(xq).all() and np.isfinite(z).all()):
             stop = "nonfinite"
@@ -482,6 +531,7 @@ def stability_run(model: SubspaceRollout, scene_data, n_steps: int, *, energy_ev
                        "bound": list(energy_bound) if energy_bound else None,
                        "per_hour": [{"hour": h + 1, "mean": a[0] / a[1], "min": a[2],
                                      "max": a[3]} for h, a in sorted(per_hour.items())]},
+            "strain_band": b.band.stats() if b.band is not None else None,
             "model_cpu_seconds": cpu, "evaluations": int(q + 1) if n_models else 0,
             "cost": cpu / max(done * dt, 1e-300)}
 

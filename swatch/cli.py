@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "verify": ("factory.verify", "check every shard of a dataset against dataset.json"),
     "features": ("learn.dataset", "distributed feature pass: dataset -> feature shards + stats"),
     "train": ("swatch.train_cmd", "training: linear, knn, forest, mlp, spring (+ DAgger)"),
+    "derive": ("learn.derive", "a trained model with rollout-only settings changed"),
     "rollout": ("rollout.cli", "learned rollout of scenes: metrics.json + VTK series"),
     "evaluate": ("rollout.evaluate", "every method on held-out scenes: evaluation.json"),
     "report": ("rollout.report", "speed vs accuracy, stability and capacity report"),
