@@ -144,3 +144,21 @@ def test_derive_keeps_the_weights_and_changes_only_rollout_parameters(trained, t
     code, err = swatch(capsys, "derive", str(trained.path), "--out", str(tmp_path / "y"),
                        "--project-strain", "1.5")
     assert code == 1 and "project_strain must be in (0, 1)" in err
+
+
+def test_bench_subspace_times_each_model_beside_the_solver(trained, fam, tmp_path):  # noqa: F811
+    """`swatch bench subspace`: per scene and model a finite cost, its ratio to the solver's
+    cost measured in the same process, and the band's settings where a model has one."""
+    from bench.bench_subspace import run
+    from learn.derive import derive
+
+    derive(trained.path, tmp_path / "band", {"project_strain": 0.01, "project_every": 2})
+    out = run([str(trained.path), str(tmp_path / "band")], str(fam.path), scenes=2, steps=200)
+    assert [(r["scene"], r["model"]) for r in out["rows"]] == [
+        (0, "m"), (0, "band"), (1, "m"), (1, "band")]
+    for r in out["rows"]:
+        assert all(np.isfinite(r[k]) and r[k] > 0 for k in ("reference_cost", "cost",
+                                                            "eval_us", "speedup"))
+        assert r["speedup"] == pytest.approx(r["reference_cost"] / r["cost"])
+    assert out["rows"][1]["band"] == {"eps": 0.01, "every": 2, "sweeps": 10}
+    assert out["rows"][0]["band"] is None and set(out["median"]) == {"m", "band"}
