@@ -27,6 +27,8 @@ from rollout.evaldata import FAILED, Evaluation  # noqa: E402
 from rollout.metrics import RMSE_LIMIT  # noqa: E402
 
 DPI = 110
+#: the speed-accuracy zoom shows methods up to this multiple of the front's largest error
+ZOOM = 1.6
 #: where failed methods are drawn on error axes (above the failure bound)
 FAIL_Y = 1.2
 LEARNED = ["#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f",
@@ -193,15 +195,14 @@ def speed_accuracy(ev: Evaluation, path: Path, at: int = 1000) -> dict:
 
 def _front_zoom(ax, pts: dict, front: list[str], st: dict, at: int) -> None:
     """The region of the Pareto front on a linear error axis: every method that did not fail
-    with a median error up to 1.5x the front's largest (at most twice the front's median, so
-    one poor member does not stretch it): the crowded corner of the log plot."""
+    with a median error up to ZOOM x the front's largest: the crowded corner of the log plot."""
     errs = [pts[n]["error_median"] for n in front if pts[n]["error_median"]]
     if not errs:
         ax.text(0.5, 0.5, "the front is the reference alone: nothing to zoom on",
                 ha="center", va="center", transform=ax.transAxes, fontsize=9)
         ax.set_axis_off()
         return
-    top = min(1.5 * max(errs), 2.0 * float(np.median(errs)))
+    top = ZOOM * max(errs)
     shown = sorted((s["speedup_median"], n) for n, s in pts.items()
                    if s["speedup_median"] and s["error_median"] not in (None, FAILED)
                    and 0 < s["error_median"] <= top)
@@ -224,8 +225,8 @@ def _front_zoom(ax, pts: dict, front: list[str], st: dict, at: int) -> None:
     ax.set_xlim(lo / 1.5, hi * 3.0)
     ax.set_xlabel("speedup over the reference solver (median over scenes)")
     ax.set_ylabel(f"rel_rmse at step {at}, % (median over scenes)")
-    ax.set_title(f"zoom on the front: every method up to {100 * top:.2g}% (1.5x the front's "
-                 "largest error, at most 2x its median); green: the front", fontsize=9)
+    ax.set_title(f"zoom on the front: every method up to {100 * top:.2g}% ({ZOOM:g}x the "
+                 "front's largest error); green: the front", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
 
 
