@@ -60,6 +60,17 @@ train s64-u16 "$DATA/family-64" --components 64 --k-steps 50 --basis-stride 2 \
 train s32-u16-dagger "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 \
   --basis-cache "$OUT/basis-cache" --dagger 2 --dagger-scene-stride 8
+# longer unrolled windows, more noise, longer training (the s32-u16 recipe otherwise)
+train s32-u32 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+  "${RECIPE[@]}" --unroll 32 --unroll-epochs 50 --state-noise 0.03 --basis-cache "$OUT/basis-cache"
+train s32-u32-n05 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+  "${RECIPE[@]}" --unroll 32 --unroll-epochs 50 --state-noise 0.05 --basis-cache "$OUT/basis-cache"
+train s32-u16-long "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+  "${RECIPE[@]}" --unroll 16 --epochs 60 --unroll-epochs 80 --state-noise 0.03 \
+  --basis-cache "$OUT/basis-cache"
+train s32-u16-xl "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+  "${RECIPE[@]}" --unroll 16 --epochs 100 --unroll-epochs 140 --state-noise 0.03 \
+  --basis-cache "$OUT/basis-cache"
 train s32-c16 "$DATA/family-32" --components 16 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s32-c32 "$DATA/family-32" --components 32 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s32-c128 "$DATA/family-32" --components 128 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
@@ -80,9 +91,15 @@ derive() {  # derive SOURCE EPS EVERY SWEEPS: OUT/models/SOURCE-b<eps%>-e<EVERY>
   echo "$OUT/models/$name"
 }
 BAND32=()
-for v in "0.01 1 10" "0.01 2 4" "0.01 8 4" "0.003 2 4" "0.003 8 4"; do
+for v in "0.01 1 10" "0.01 8 4" "0.003 2 4"; do
   # shellcheck disable=SC2086
   BAND32+=("$(derive s32-u16 $v)")
+done
+for src in s32-u16-xl; do
+  for v in "0.01 8 4" "0.003 2 4"; do
+    # shellcheck disable=SC2086
+    BAND32+=("$(derive $src $v)")
+  done
 done
 BAND64=()
 for src in s64 s64-u16; do
@@ -95,7 +112,8 @@ BAND64+=("$(derive s64-u16 0.01 2 4)")
 
 EVAL=(timeout 14400 "${MPI[@]}" evaluate --steps 1000 --long 100000 --split all --no-progress)
 SWEEP=()
-for m in s32 s32-u16 s32-u16-dagger s32-c16 s32-c32 s32-c128 s32-k20 s32-k100 s32-h64 s32-h128; do
+for m in s32 s32-u16 s32-u16-dagger s32-u32 s32-u32-n05 s32-u16-long s32-u16-xl s32-c16 s32-c32 s32-c128 \
+         s32-k20 s32-k100 s32-h64 s32-h128; do
   [ -f "$OUT/models/$m/model.json" ] && SWEEP+=("$OUT/models/$m")
 done
 "${EVAL[@]}" "${SWEEP[@]}" baselines physics-coarse:8 --dataset "$DATA/family-32-heldout" \
@@ -117,7 +135,13 @@ long() {  # long FAMILY MODEL TAG
 }
 stability 32 s32-u16 32
 stability 32 s32-u16-b1-e8-s4 32-band
+derive s32-u16-long 0.01 8 4 > /dev/null  # beside the evaluation only
+stability 32 s32-u16-long-b1-e8-s4 32-long-band
+stability 32 s32-u16-xl-b1-e8-s4 32-xl-band
+stability 32 s32-u16-xl 32-xl
 stability 64 s64-u16-b1-e2-s4 64-band
 long 32 s32-u16 32
 long 32 s32-u16-b1-e8-s4 32-band
+long 32 s32-u16-long-b1-e8-s4 32-long-band
+long 32 s32-u16-xl-b1-e8-s4 32-xl-band
 long 64 s64-u16-b1-e2-s4 64-band

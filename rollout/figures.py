@@ -32,8 +32,8 @@ ZOOM = 1.6
 #: where failed methods are drawn on error axes (above the failure bound)
 FAIL_Y = 1.2
 LEARNED = ["#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f",
-           "#1f77b4", "#ff7f0e", "#2ca02c"]
-LEARNED_MARKERS = ["^", "v", "P", "*", "h", "<", ">", "p", "8", "d"]
+           "#1f77b4", "#ff7f0e", "#2ca02c", "#ff9896", "#c5b0d5", "#c49c94", "#9edae5"]
+LEARNED_MARKERS = ["^", "v", "P", "*", "h", "<", ">", "p", "8", "d", "H", "^", "v", "P"]
 
 
 def style(ev: Evaluation) -> dict[str, dict]:
