@@ -144,4 +144,5 @@ long 32 s32-u16 32
 long 32 s32-u16-b1-e8-s4 32-band
 long 32 s32-u16-long-b1-e8-s4 32-long-band
 long 32 s32-u16-xl-b1-e8-s4 32-xl-band
+long 32 s32-u16-xl 32-xl
 long 64 s64-u16-b1-e2-s4 64-band
