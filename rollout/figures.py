@@ -442,7 +442,7 @@ def capacity_sweep(ev: Evaluation, path: Path, at: int = 1000) -> dict:
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.8))
     lines = 0
     styles = ["-", "--", ":", "-."]
-    for fam, members in sorted(fams.items()):
+    for fi, (fam, members) in enumerate(sorted(fams.items())):
         members.sort()
         for ti, tag in enumerate(ev.datasets):
             rows = []  # (x, plotted error, cost, name, failed)
@@ -481,7 +481,8 @@ def capacity_sweep(ev: Evaluation, path: Path, at: int = 1000) -> dict:
             for r in line:
                 more = sum(1 for q in rest if q[0] == r[0])
                 a1.annotate(r[3] + (f" (+{more} hollow)" if more else ""), (r[0], r[1]),
-                            textcoords="offset points", xytext=(4, 4), fontsize=7)
+                            textcoords="offset points", xytext=(6, 4 - 11 * (fi % 3)),
+                            fontsize=7)  # families at one capacity: labels stacked
             lines += 1
     ref = [evaldata.summary(ev, "physics", t, at)["cost_median"] for t in ev.datasets
            if "physics" in ev.methods]
