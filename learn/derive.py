@@ -18,8 +18,6 @@ from pathlib import Path
 
 from learn.store import MODEL_JSON, load_model, save_model
 
-#: kind -> its rollout-only parameters
-ROLLOUT_ONLY = {"subspace": ("project_strain", "project_every", "project_sweeps")}
 #: model.json entries `save_model` (and the estimator's `extra_meta`) write afresh
 _REFILLED = ("format_version", "swatch_version", "kind", "libraries", "params", "n_features",
              "n_outputs", "weights")
@@ -31,7 +29,8 @@ def derive(src: str | Path, out: str | Path, changes: dict) -> dict:
     src, out = Path(src), Path(out)
     loaded = load_model(src)
     kind = loaded.meta["kind"]
-    allowed = ROLLOUT_ONLY.get(kind, ())
+    est = loaded.estimator
+    allowed = tuple(getattr(est, "ROLLOUT_PARAMS", ()))  # what the kind lets change
     bad = sorted(set(changes) - set(allowed))
     if bad:
         raise ValueError(f"{', '.join(bad)} cannot change without retraining a "
@@ -45,7 +44,6 @@ def derive(src: str | Path, out: str | Path, changes: dict) -> dict:
         if Path(prior.get("path", "")).resolve() != src.resolve():
             raise ValueError(f"{out} holds another model (not derived from "
                              f"{src}); choose a new --out")
-    est = loaded.estimator
     est.set_params(**changes)
     if hasattr(est, "check_projection"):
         est.check_projection()

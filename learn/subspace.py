@@ -100,6 +100,7 @@ class SubspaceModel:
     parameters in `__init__`, `fit(data, comm)` returns self, learned state ends in `_`)."""
 
     kind = "subspace"
+    ROLLOUT_PARAMS = ROLLOUT_PARAMS
 
     def __init__(self, n_components: int | None = None, energy: float | None = None,
                  k_steps: int = 50, state: str = "velocity", hidden: int = 256,
@@ -165,6 +166,13 @@ class SubspaceModel:
                 raise ValueError(f"subspace: no parameter {k!r}")
             setattr(self, k, v)
         return self
+
+    def band_settings(self) -> dict | None:
+        """The strain band's settings as the rollout records them, or None without one."""
+        if self.project_strain is None:
+            return None
+        return {"eps": float(self.project_strain), "every": int(self.project_every),
+                "sweeps": int(self.project_sweeps)}
 
     def check_projection(self) -> None:
         """A clear error for a strain band the rollout cannot apply."""
@@ -712,6 +720,9 @@ class SubspaceModel:
         # decode straight from the standardised state: x = x0 + z_q @ Uq, v = v0 + z_2 @ Uv
         self._Uq = (self.s_std_[:C, None] * U).astype(np.float32)
         self._x0 = (self.basis_.mean_ + self.s_mean_[:C] @ U).astype(np.float32)
+        # ... and back (the strain band re-encodes positions): z_q = x @ Eq - eq
+        self._Eq = (U / self.s_std_[:C, None]).T.astype(np.float32)
+        self._eq = (U @ self.basis_.mean_ + self.s_mean_[:C]) / self.s_std_[:C]
         scale = 1.0 if self.state == "velocity" else 1.0 / (int(self.k_steps) * self.dt_)
         self._Uv = (scale * self.s_std_[C:, None] * U).astype(np.float32)
         self._v0 = (scale * self.s_mean_[C:] @ U).astype(np.float32)

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from swatch import signals
-from swatch.atomic import write_bytes_atomic, write_json_atomic
+from swatch.atomic import clear_stale_temporaries_under, write_bytes_atomic, write_json_atomic
 from swatch.errors import EXPECTED_ERRORS
 from swatch.mpi import abort_on_error, collective_error, dynamic_items, rank_env_threads, world
 from swatch.progress import SharedProgress
@@ -547,8 +547,7 @@ def evaluate(plan: Plan, out: Path, comm, progress: bool = True) -> dict | None:
     store = Store(out)
     if comm.Get_rank() == 0:  # a killed run's half-written records; nobody writes yet
         for sub in ("records", "frames"):
-            for stale in (Path(out) / sub).glob("*/.*.tmp"):
-                stale.unlink(missing_ok=True)
+            clear_stale_temporaries_under(Path(out) / sub)
     comm.Barrier()
     _one_thread()
     nm, ns = len(plan.methods), len(plan.refs)

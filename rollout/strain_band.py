@@ -95,10 +95,13 @@ class StrainBand:
         #: sweeps made and projections that ended with springs still outside (statistics)
         self.n_calls = self.n_sweeps = self.n_unconverged = 0
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        """Project positions `(V, 3)` float64 in place (and return them)."""
+    def __call__(self, x: np.ndarray, count: bool = True) -> np.ndarray:
+        """Project positions `(V, 3)` float64 in place (and return them); `count=False`
+        leaves the statistics alone (a warm-up)."""
         made, outside = _band_sweeps(x, self.I, self.J, self.lo, self.hi, self.lo2, self.hi2,
                                      self.wI, self.wJ, self.sweeps)
+        if not count:
+            return x
         self.n_calls += 1
         self.n_sweeps += made
         self.n_unconverged += int(outside > 0 and made == self.sweeps)

@@ -121,11 +121,9 @@ class BoundScene:
             self.project_every = int(est.project_every)
             # encode the positions straight from the whole cloth (zero rows at the pins):
             # z_q = (x - s axis) @ Eq - eq
-            U = est.basis_.components_
-            sq = est.s_std_[:self.C]
             self.Eq = np.zeros((3 * self.V, self.C), np.float32)
-            self.Eq[cols] = (U / sq[:, None]).T.astype(np.float32)
-            self.eq = ((U @ est.basis_.mean_ + est.s_mean_[:self.C]) / sq).astype(np.float64)
+            self.Eq[cols] = est._Eq
+            self.eq = est._eq
 
     def exo(self, t: float) -> np.ndarray:
         return self.est.standard_inputs(self.inputs.at(t))
@@ -165,8 +163,7 @@ class BoundScene:
             self.band(x)
             s, _ = self.inputs.handle(self.times(step)[1])
             xr = (x - s * self.inputs.axis).astype(np.float32).reshape(-1)
-            z = z.copy()
-            z[:self.C] = xr @ self.Eq - self.eq
+            z[:self.C] = xr @ self.Eq - self.eq  # z is the step's own new array
         return z, x
 
     def times(self, step: int) -> tuple[float, float]:
@@ -215,13 +212,8 @@ class SubspaceRollout(RolloutModel):
                         "vertex")
 
     def describe(self) -> dict:
-        band = None
-        if self.est.project_strain is not None:
-            band = {"eps": float(self.est.project_strain),
-                    "every": int(self.est.project_every),
-                    "sweeps": int(self.est.project_sweeps)}
         return {"name": self.name, "target": self.target, "k_steps": self.k_steps,
-                "capacity": self.meta.get("capacity"), "strain_band": band,
+                "capacity": self.meta.get("capacity"), "strain_band": self.est.band_settings(),
                 "decode": f"cost counts one decode per K = {self.k_steps} steps; metrics "
                           f"decode every step (linear interpolation of the reduced state)"}
 
@@ -246,8 +238,7 @@ def _warm_up(b: BoundScene, phys: Physics, x, v, t) -> None:
         b.positions(z1, 1)
         b.velocities(z1, 1)
         if b.band is not None:
-            b.band(b.positions(z1, 1))
-            b.band.n_calls = b.band.n_sweeps = b.band.n_unconverged = 0
+            b.band(b.positions(z1, 1), count=False)
         phys.max_stretch(np.asarray(x, np.float64))
         Physics(b.scene).advance(np.array(x, np.float64), np.array(v, np.float64), t)
 

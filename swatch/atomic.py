@@ -56,8 +56,18 @@ def clear_stale_temporaries(path: str | Path) -> int:
     Only for a file that one process writes at a time (a resumed unit of work): the
     temporaries of a writer that is still running would go too. Returns how many went."""
     path = Path(path)
+    return _unlink_all(path.parent.glob(f".{path.name}.*.tmp"))
+
+
+def clear_stale_temporaries_under(directory: str | Path) -> int:
+    """Remove every temporary a killed writer left in the subdirectories of `directory`
+    (one level down, as a per-method record store keeps them); only while nobody writes."""
+    return _unlink_all(Path(directory).glob("*/.*.tmp"))
+
+
+def _unlink_all(paths) -> int:
     n = 0
-    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+    for stale in paths:
         stale.unlink(missing_ok=True)
         n += 1
     return n
