@@ -47,38 +47,40 @@ gen jobs/family-64.toml "$DATA/family-64-heldout" --seed 1064 --scenes 24
 
 # the recipe shared by every model (docs/subspace.md, "Training")
 RECIPE=(--hidden 256 --depth 3 --epochs 40 --unroll-epochs 30 --unroll 8 --sample-stride 5)
-train s32 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
+F32=(--components 64 --k-steps 50 --basis-stride 4)   # the 32x32 base: 64 components, K = 50
+CACHE=(--basis-cache "$OUT/basis-cache")
+train s32 "$DATA/family-32" "${F32[@]}" "${RECIPE[@]}"
 train s64 "$DATA/family-64" --components 64 --k-steps 50 --basis-stride 2 "${RECIPE[@]}"
 # capacity sweep on 32x32, one knob at a time around s32
 # the stability recipe of the best 32x32 model: windows of 16, noise 0.03, 40 unrolled epochs
-train s32-u16 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+train s32-u16 "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03
 # ... the same recipe on 64x64
 train s64-u16 "$DATA/family-64" --components 64 --k-steps 50 --basis-stride 2 \
-  "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 --basis-cache "$OUT/basis-cache"
+  "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 "${CACHE[@]}"
 # ... and two DAgger rounds in the reduced space after it (every 8th train scene)
-train s32-u16-dagger "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+train s32-u16-dagger "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 \
-  --basis-cache "$OUT/basis-cache" --dagger 2 --dagger-scene-stride 8
+  "${CACHE[@]}" --dagger 2 --dagger-scene-stride 8
 # longer unrolled windows, more noise, longer training (the s32-u16 recipe otherwise)
-train s32-u32 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
-  "${RECIPE[@]}" --unroll 32 --unroll-epochs 50 --state-noise 0.03 --basis-cache "$OUT/basis-cache"
-train s32-u32-n05 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
-  "${RECIPE[@]}" --unroll 32 --unroll-epochs 50 --state-noise 0.05 --basis-cache "$OUT/basis-cache"
-train s32-u16-long "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+train s32-u32 "$DATA/family-32" "${F32[@]}" \
+  "${RECIPE[@]}" --unroll 32 --unroll-epochs 50 --state-noise 0.03 "${CACHE[@]}"
+train s32-u32-n05 "$DATA/family-32" "${F32[@]}" \
+  "${RECIPE[@]}" --unroll 32 --unroll-epochs 50 --state-noise 0.05 "${CACHE[@]}"
+train s32-u16-long "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --unroll 16 --epochs 60 --unroll-epochs 80 --state-noise 0.03 \
-  --basis-cache "$OUT/basis-cache"
-train s32-u16-xl "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+  "${CACHE[@]}"
+train s32-u16-xl "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --unroll 16 --epochs 100 --unroll-epochs 140 --state-noise 0.03 \
-  --basis-cache "$OUT/basis-cache"
+  "${CACHE[@]}"
 train s32-c16 "$DATA/family-32" --components 16 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s32-c32 "$DATA/family-32" --components 32 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s32-c128 "$DATA/family-32" --components 128 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s32-k20 "$DATA/family-32" --components 64 --k-steps 20 --basis-stride 4 "${RECIPE[@]}"
 train s32-k100 "$DATA/family-32" --components 64 --k-steps 100 --basis-stride 4 "${RECIPE[@]}"
-train s32-h64 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+train s32-h64 "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --hidden 64
-train s32-h128 "$DATA/family-32" --components 64 --k-steps 50 --basis-stride 4 \
+train s32-h128 "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --hidden 128
 
 derive() {  # derive SOURCE EPS EVERY SWEEPS: OUT/models/SOURCE-b<eps%>-e<EVERY>-s<SWEEPS>
