@@ -122,9 +122,15 @@ done
   "${BAND32[@]}" --out "$OUT/eval-s32" --long-scenes 2 --max-scenes 16
 "${EVAL[@]}" "$OUT/models/s64" "$OUT/models/s64-u16" "${BAND64[@]}" baselines physics-coarse:8 physics-coarse:16 \
   --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64" --long-scenes 1 --max-scenes 8
+# the cloth figure and the animation: the models the goals are judged on, not the first eight
+CLOTH32=(s32-u16 s32-u16-b1-e8-s4 s32-u16-long s32-u16-xl s32-u16-xl-b1-e8-s4 physics-coarse:2
+         physics-dt:2)
+CLOTH64=(s64 s64-u16 s64-u16-b1-e8-s4 s64-u16-b1-e2-s4 physics-coarse:2 physics-dt:2)
 for f in 32 64; do
+  cloth="CLOTH$f[@]"
   "$BIN/python" -m swatch report "$OUT/eval-s$f" --out "docs/report-family-$f" \
-    --command "bash jobs/subspace.sh $OUT" --notes "jobs/report_notes_family.md"
+    --command "bash jobs/subspace.sh $OUT" --notes "jobs/report_notes_family.md" \
+    --cloth-methods "${!cloth}"
 done
 stability() {  # stability FAMILY MODEL TAG
   timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-$1-heldout" \
