@@ -6,10 +6,15 @@
 `stability` rolls the model out beside the truth on every held-out scene (the evaluation's
 long runs cover its first scenes only) and records, per scene, the stable steps, why it
 stopped, the largest and last rel_rmse and the largest stretch; a rerun computes only the
-missing scenes of the same model and horizon (another model's file is refused). `long` runs
+missing scenes of the same model and horizon (another model's file is refused). With
+`--without-truth` it runs the checks of `long` on every scene instead (finite, stretch, energy
+within the physics' range over `--truth-steps`): no error bound, but the truth's cost (on
+64x64, 2 CPU s per simulated second: 200 s a scene for 100,000 steps) is paid only for the
+energy range; `--no-energy-bound` records the energy without stopping on it. `long` runs
 one scene for ten simulated hours (by default) without the truth (`rollout.subspace.
-stability_run`): finite, stretch within the bound, energy within the physics' own range on
-that scene widened by that range on both sides. The speed-accuracy comparison with the
+stability_run`): finite, stretch within the bound, energy within the range of the physics'
+own states on that scene and of their projections onto the model's basis, widened by that range
+on both sides (`rollout.subspace.energy_bound`). The speed-accuracy comparison with the
 physics baselines is `swatch evaluate` (jobs/subspace.sh); the cost of the model's own loop
 is `swatch bench subspace`.
 """
@@ -48,15 +53,30 @@ def cmd_stability(args) -> int:
     ds = Dataset(args.heldout)
     model = load_rollout_model(args.model)
     out = Path(args.out)
-    res = json.loads(out.read_text()) if out.is_file() else {"model": args.model,
-                                                              "steps": args.steps, "scenes": {}}
-    if (res.get("model"), res.get("steps")) != (args.model, args.steps):
-        raise SystemExit(f"{out}: holds {res.get('steps')} steps of {res.get('model')}, not "
-                         f"{args.steps} of {args.model}: choose another --out")
+    mode = "truth"
+    if args.without_truth:
+        mode = (f"without truth, energy every {args.energy_every} against the physics' "
+                f"range (and its projection) over {args.truth_steps}"
+                f"{' recorded, not bounded' if args.no_energy_bound else ''}")
+    res = json.loads(out.read_text()) if out.is_file() else {
+        "model": args.model, "steps": args.steps, "mode": mode, "scenes": {}}
+    held = (res.get("model"), res.get("steps"), res.get("mode", "truth"))
+    if held != (args.model, args.steps, mode):
+        raise SystemExit(f"{out}: holds {held[1]} steps of {held[0]} ({held[2]}), not "
+                         f"{args.steps} of {args.model} ({mode}): choose another --out")
     for i in ds.scene_indices[:args.scenes] if args.scenes else ds.scene_indices:
         if str(i) in res["scenes"]:
             continue
         t0 = time.perf_counter()
+        if args.without_truth:
+            res["scenes"][str(i)] = _without_truth(model, ds.read_scene(i), args)
+            write_json_atomic(out, res)
+            r = res["scenes"][str(i)]
+            print(f"scene {i}: {r['stable_steps']}/{args.steps} ({r['stop_reason'] or 'ok'}), "
+                  f"max stretch {r['max_stretch']:.4g}, energy [{r['energy']['min']:.4g}, "
+                  f"{r['energy']['max']:.4g}] J within [{r['energy_bound'][0]:.4g}, "
+                  f"{r['energy_bound'][1]:.4g}] ({time.perf_counter() - t0:.0f} s)", flush=True)
+            continue
         r = rollout(model, ds.read_scene(i), n_steps=args.steps, keep_frames=False)
         res["scenes"][str(i)] = {
             "stable_steps": r.stable_steps, "stop_reason": r.stop_reason,
@@ -74,21 +94,42 @@ def cmd_stability(args) -> int:
     return 0
 
 
+def _energy_bound(scene, truth_steps: int, model) -> tuple[dict, tuple[float, float]]:
+    """The physics' energy range over its first `truth_steps` on the scene (and that of its
+    states projected onto the model's basis), and the bound (`rollout.subspace.
+    energy_bound`)."""
+    from rollout.subspace import energy_bound, truth_energy
+
+    ref = truth_energy(scene, truth_steps, model=model)
+    return ref, energy_bound(ref)
+
+
+def _without_truth(model, sd, args) -> dict:
+    """One scene of `stability --without-truth`: `stability_run` with the energy bound."""
+    from rollout.subspace import stability_run
+
+    ref, bound = _energy_bound(sd.scene, args.truth_steps, model)
+    r = stability_run(model, sd, args.steps, energy_every=args.energy_every,
+                      energy_bound=None if args.no_energy_bound else bound)
+    return {"stable_steps": r["steps"], "stop_reason": r["stop_reason"],
+            "max_stretch": r["max_stretch"], "stretch_bound": r["stretch_bound"],
+            "energy": r["energy"], "energy_bound": list(bound), "truth_energy": ref,
+            "model_cpu_seconds": r["model_cpu_seconds"]}
+
+
 def cmd_long(args) -> int:
     """Ten simulated hours (by default) on one scene without the truth (stability_run), the
     energy bound from the physics' own range over `--truth-steps`."""
     from factory.shards import Dataset
     from rollout.models import load_rollout_model
-    from rollout.subspace import stability_run, truth_energy
+    from rollout.subspace import stability_run
     from swatch.atomic import write_json_atomic
 
     _one_thread()
     ds = Dataset(args.heldout)
     model = load_rollout_model(args.model)
     sd = ds.read_scene(args.scene)
-    ref = truth_energy(sd.scene, args.truth_steps)
-    span = ref["max"] - ref["min"]
-    bound = (ref["min"] - span, ref["max"] + span)
+    ref, bound = _energy_bound(sd.scene, args.truth_steps, model)
     n = int(round(args.hours * 3600 / sd.scene.dt))
     t0 = time.perf_counter()
 
@@ -116,6 +157,15 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--steps", type=int, default=100000)
     s.add_argument("--scenes", type=int, default=0)
     s.add_argument("--out", required=True)
+    s.add_argument("--without-truth", action="store_true",
+                   help="the checks of `long` (finite, stretch, energy) instead of the truth")
+    s.add_argument("--truth-steps", type=int, default=5000,
+                   help="physics steps for the energy range of --without-truth (5000)")
+    s.add_argument("--energy-every", type=int, default=1000,
+                   help="with --without-truth: steps between energy checks (1000)")
+    s.add_argument("--no-energy-bound", action="store_true",
+                   help="with --without-truth: record the energy against the bound, do not "
+                        "stop on it (finite and stretch only)")
     lg = sub.add_parser("long")
     lg.add_argument("--heldout", required=True)
     lg.add_argument("--model", required=True)

@@ -50,14 +50,16 @@ RECIPE=(--hidden 256 --depth 3 --epochs 40 --unroll-epochs 30 --unroll 8 --sampl
 F32=(--components 64 --k-steps 50 --basis-stride 4)   # the 32x32 base: 64 components, K = 50
 CACHE=(--basis-cache "$OUT/basis-cache")
 train s32 "$DATA/family-32" "${F32[@]}" "${RECIPE[@]}"
-train s64 "$DATA/family-64" --components 64 --k-steps 50 --basis-stride 2 "${RECIPE[@]}"
 # capacity sweep on 32x32, one knob at a time around s32
 # the stability recipe of the best 32x32 model: windows of 16, noise 0.03, 40 unrolled epochs
 train s32-u16 "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03
-# ... the same recipe on 64x64
-train s64-u16 "$DATA/family-64" --components 64 --k-steps 50 --basis-stride 2 \
+# ... the same recipe on 64x64, and trained longer as s32-u16-xl (9 and 12 min on one rank)
+F64=(--components 64 --k-steps 50 --basis-stride 2)
+train s64-u16 "$DATA/family-64" "${F64[@]}" \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 "${CACHE[@]}"
+train s64-u16-xl "$DATA/family-64" "${F64[@]}" \
+  "${RECIPE[@]}" --unroll 16 --epochs 100 --unroll-epochs 140 --state-noise 0.03 "${CACHE[@]}"
 # ... and two DAgger rounds in the reduced space after it (every 8th train scene)
 train s32-u16-dagger "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 \
@@ -103,14 +105,11 @@ for src in s32-u16-xl; do
     BAND32+=("$(derive $src $v)")
   done
 done
-BAND64=()
-for src in s64 s64-u16; do
-  for v in "0.01 1 10" "0.01 8 4" "0.003 2 4"; do
-    # shellcheck disable=SC2086
-    BAND64+=("$(derive $src $v)")
-  done
+BAND64=("$(derive s64-u16 0.01 8 4)")
+for v in "0.01 8 4" "0.01 2 4" "0.003 2 4"; do
+  # shellcheck disable=SC2086
+  BAND64+=("$(derive s64-u16-xl $v)")
 done
-BAND64+=("$(derive s64-u16 0.01 2 4)")
 
 EVAL=(timeout 14400 "${MPI[@]}" evaluate --steps 1000 --long 100000 --split all --no-progress)
 SWEEP=()
@@ -120,12 +119,15 @@ for m in s32 s32-u16 s32-u16-dagger s32-u32 s32-u32-n05 s32-u16-long s32-u16-xl 
 done
 "${EVAL[@]}" "${SWEEP[@]}" baselines physics-coarse:8 --dataset "$DATA/family-32-heldout" \
   "${BAND32[@]}" --out "$OUT/eval-s32" --long-scenes 2 --max-scenes 16
-"${EVAL[@]}" "$OUT/models/s64" "$OUT/models/s64-u16" "${BAND64[@]}" baselines physics-coarse:8 physics-coarse:16 \
+# 64x64: the baselines without physics-dt:3 (23-34% at 1,000 steps, 10x the reference's cost)
+"${EVAL[@]}" "$OUT/models/s64-u16" "$OUT/models/s64-u16-xl" "${BAND64[@]}" physics physics-dt:2 \
+  physics-dt:4 physics-coarse:2 physics-coarse:3 physics-coarse:4 physics-coarse:8 physics-coarse:16 \
   --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64" --long-scenes 1 --max-scenes 8
 # the cloth figure and the animation: the models the goals are judged on, not the first eight
 CLOTH32=(s32-u16 s32-u16-b1-e8-s4 s32-u16-long s32-u16-xl s32-u16-xl-b1-e8-s4 physics-coarse:2
          physics-dt:2)
-CLOTH64=(s64 s64-u16 s64-u16-b1-e8-s4 s64-u16-b1-e2-s4 physics-coarse:2 physics-dt:2)
+CLOTH64=(s64-u16 s64-u16-xl s64-u16-xl-b1-e8-s4 s64-u16-xl-b1-e2-s4 physics-coarse:2
+         physics-coarse:8)
 for f in 32 64; do
   cloth="CLOTH$f[@]"
   "$BIN/python" -m swatch report "$OUT/eval-s$f" --out "docs/report-family-$f" \
@@ -147,10 +149,16 @@ derive s32-u16-long 0.01 8 4 > /dev/null  # beside the evaluation only
 stability 32 s32-u16-long-b1-e8-s4 32-long-band
 stability 32 s32-u16-xl-b1-e8-s4 32-xl-band
 stability 32 s32-u16-xl 32-xl
-stability 64 s64-u16-b1-e2-s4 64-band
+# 64x64 beside the truth costs 200 s a scene: every scene without it (finite, stretch, energy)
+timeout 14400 "$BIN/python" jobs/subspace.py stability --without-truth \
+  --heldout "$DATA/family-64-heldout" --model "$OUT/models/s64-u16-xl-b1-e8-s4" --steps 100000 \
+  --out "$OUT/stability-64-xl-band-free.json"
 long 32 s32-u16 32
 long 32 s32-u16-b1-e8-s4 32-band
 long 32 s32-u16-long-b1-e8-s4 32-long-band
 long 32 s32-u16-xl-b1-e8-s4 32-xl-band
 long 32 s32-u16-xl 32-xl
-long 64 s64-u16-b1-e2-s4 64-band
+long 64 s64-u16-xl-b1-e8-s4 64-xl-band
+[ -f "$OUT/long-64-xl-band-scene1.json" ] || timeout 14400 "$BIN/python" jobs/subspace.py long \
+  --heldout "$DATA/family-64-heldout" --model "$OUT/models/s64-u16-xl-b1-e8-s4" --scene 1 \
+  --hours 10 --out "$OUT/long-64-xl-band-scene1.json"

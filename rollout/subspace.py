@@ -445,20 +445,51 @@ class ClothEnergy:
         return ke + pe + 0.5 * float((self.k * ext * ext).sum())
 
 
-def truth_energy(scene, n_steps: int, every: int = 100) -> dict:
+def truth_energy(scene, n_steps: int, every: int = 100,
+                 model: SubspaceRollout | None = None) -> dict:
     """The physics' energy range over `n_steps` from the scene's initial state (the yardstick
-    of `stability_run`)."""
+    of `stability_run`). With `model`, also the range of the same states seen through its
+    basis (`projected`: encoded and decoded): the energy the best state the model can hold
+    has. Stiff springs turn the basis' small, rough truncation residual into spring energy
+    (64x64 held-out scene 0 at step 1,000: 0.014 J in the truth's springs, 1.2 J in its
+    projection's), so that is what a reduced model is held to, not the exact physics."""
     ph = Physics(scene)
     en = ClothEnergy(scene)
+    b = BoundScene(model.est, scene) if model is not None else None
     x, v = ph.initial_state()
-    vals = [en(x, v)]
+    vals, proj = [en(x, v)], []
+
+    def project(x, v, step):
+        z = b.encode(x, v, step * scene.dt)
+        proj.append(en(b.positions(z, step), b.velocities(z, step)))
+
+    if b is not None:
+        project(x, v, 0)
     for n in range(n_steps):
         x, v = ph.advance(x, v, n * scene.dt)
         if (n + 1) % every == 0:
             vals.append(en(x, v))
+            if b is not None:
+                project(x, v, n + 1)
     a = np.array(vals)
-    return {"steps": n_steps, "min": float(a.min()), "max": float(a.max()),
-            "mean": float(a.mean()), "last_half_mean": float(a[len(a) // 2:].mean())}
+    out = {"steps": n_steps, "min": float(a.min()), "max": float(a.max()),
+           "mean": float(a.mean()), "last_half_mean": float(a[len(a) // 2:].mean())}
+    if b is not None:
+        p = np.array(proj)
+        out["projected"] = {"min": float(p.min()), "max": float(p.max()),
+                            "mean": float(p.mean())}
+    return out
+
+
+def energy_bound(ref: dict) -> tuple[float, float]:
+    """The energy bound of `stability_run` from a `truth_energy` record: the range of the
+    physics' states and, where recorded, of their projections onto the model's basis,
+    widened by that range on both sides."""
+    lo, hi = ref["min"], ref["max"]
+    if "projected" in ref:
+        lo, hi = min(lo, ref["projected"]["min"]), max(hi, ref["projected"]["max"])
+    span = hi - lo
+    return lo - span, hi + span
 
 
 def stability_run(model: SubspaceRollout, scene_data, n_steps: int, *, energy_every: int = 1000,

@@ -343,12 +343,20 @@ def test_handle_pins_are_exact_and_other_families_refused(tmp_path):
 def test_stability_run_checks_without_the_truth(trained, fam):
     from factory.shards import Dataset
     from rollout.models import load_rollout_model
-    from rollout.subspace import stability_run, truth_energy
+    from rollout.subspace import energy_bound, stability_run, truth_energy
 
     model = load_rollout_model(trained.path)
     sd = Dataset(fam.path).read_scene(6)
     ref = truth_energy(sd.scene, 400)
-    assert ref["min"] < ref["max"]
+    assert ref["min"] < ref["max"] and "projected" not in ref
+    # through the model's basis: the same states, projected; the bound holds both ranges
+    both = truth_energy(sd.scene, 400, model=model)
+    assert {k: both[k] for k in ref} == ref
+    p = both["projected"]
+    assert np.isfinite([p["min"], p["max"]]).all() and p["min"] <= p["mean"] <= p["max"]
+    lo, hi = energy_bound(both)
+    assert lo < min(ref["min"], p["min"]) and max(ref["max"], p["max"]) < hi
+    assert energy_bound(ref) == (2 * ref["min"] - ref["max"], 2 * ref["max"] - ref["min"])
     out = stability_run(model, sd, 3000, energy_every=100)
     assert out["steps"] + 10 * (out["stop_reason"] is not None) >= 10
     assert out["energy"]["every_steps"] == 100
@@ -357,6 +365,48 @@ def test_stability_run_checks_without_the_truth(trained, fam):
     # an energy bound the physics itself breaks stops the run and says so
     tight = stability_run(model, sd, 3000, energy_every=100, energy_bound=(0.0, 0.0))
     assert tight["stop_reason"] in ("energy", "stretch", "nonfinite")
+
+
+def test_stability_job_without_the_truth_records_each_scene_and_refuses_another_mode(
+        trained, fam, tmp_path):
+    """`jobs/subspace.py stability --without-truth`: the ten-hour checks on every scene; the
+    energy either bounds the run or, with --no-energy-bound, is only recorded; a file of the
+    other mode is refused rather than mixed."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "subspace_job", Path(__file__).parents[1] / "jobs" / "subspace.py")
+    job = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(job)
+    base = ["stability", "--heldout", str(fam.path), "--model", str(trained.path),
+            "--steps", "400", "--scenes", "2", "--without-truth", "--truth-steps", "200",
+            "--energy-every", "50"]
+    out = tmp_path / "free.json"
+    assert job.main(base + ["--out", str(out), "--no-energy-bound"]) == 0
+    free = json.loads(out.read_text())
+    assert free["mode"].endswith("recorded, not bounded") and sorted(free["scenes"]) == ["0", "1"]
+    for r in free["scenes"].values():
+        assert r["stop_reason"] != "energy"  # recorded, never the reason it stopped
+        lo, hi = r["energy_bound"]
+        t, tp = r["truth_energy"], r["truth_energy"]["projected"]
+        assert lo < min(t["min"], tp["min"]) and max(t["max"], tp["max"]) < hi
+        assert r["energy"]["every_steps"] == 50
+        if r["stop_reason"] is None:
+            assert r["stable_steps"] == 400 and np.isfinite(r["energy"]["max"])
+    with pytest.raises(SystemExit, match="recorded, not bounded"):
+        job.main(base + ["--out", str(out)])  # bounded energy into the unbounded file
+    bounded = tmp_path / "bounded.json"
+    assert job.main(base + ["--out", str(bounded)]) == 0
+    for i, r in json.loads(bounded.read_text())["scenes"].items():
+        f = free["scenes"][i]
+        lo, hi = r["energy_bound"]
+        assert [lo, hi] == f["energy_bound"]  # the same physics range, the same bound
+        left = not (lo <= f["energy"]["min"] and f["energy"]["max"] <= hi)
+        if r["stop_reason"] == "energy":  # the same trajectory, stopped where it left
+            assert left and r["stable_steps"] < f["stable_steps"]
+        else:
+            assert r["stable_steps"] == f["stable_steps"] and r["stop_reason"] == f["stop_reason"]
+            assert not left
 
 
 if __name__ == "__main__":
