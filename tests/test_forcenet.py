@@ -267,10 +267,14 @@ def test_two_ranks_train_the_same_network_as_one():
         for key, val in ser.stats_.items():   # sums in another order: round-off only
             np.testing.assert_allclose(par.stats_[key], val, rtol=1e-9,
                                        atol=1e-12 * np.abs(np.asarray(val)).max())
+        # the weights agree to round-off amplified by L-BFGS in the directions the data
+        # barely determine (seen on an AMD EPYC machine: 1.6e-6 on one weight of 2e-3, a
+        # 7-weight output layer, while the laws agreed to 6e-9): scaled by the network's
+        # largest weight, not each layer's; the laws below are the tight check
+        scale = max(float(p.detach().abs().max()) for p in ser.nets_.parameters())
         for a, b in zip(par.nets_.parameters(), ser.nets_.parameters(), strict=True):
-            b = b.detach().numpy()   # components the data leave undetermined differ at
-            np.testing.assert_allclose(a.detach().numpy(), b, rtol=1e-6,    # round-off
-                                       atol=1e-6 * max(np.abs(b).max(), 1.0))
+            np.testing.assert_allclose(a.detach().numpy(), b.detach().numpy(), rtol=1e-6,
+                                       atol=1e-5 * scale)
         for blk in blocks:   # and the laws they give agree to round-off
             for f in (0, blk.n - 1):
                 ref = ser.accel_torch(blk.x[f], blk.v[f], blk.t[f], blk.scene)
