@@ -69,9 +69,8 @@ def cmd_stability(args) -> int:
             continue
         t0 = time.perf_counter()
         if args.without_truth:
-            res["scenes"][str(i)] = _without_truth(model, ds.read_scene(i), args)
+            r = res["scenes"][str(i)] = _without_truth(model, ds.read_scene(i), args)
             write_json_atomic(out, res)
-            r = res["scenes"][str(i)]
             print(f"scene {i}: {r['stable_steps']}/{args.steps} ({r['stop_reason'] or 'ok'}), "
                   f"max stretch {r['max_stretch']:.4g}, energy [{r['energy']['min']:.4g}, "
                   f"{r['energy']['max']:.4g}] J within [{r['energy_bound'][0]:.4g}, "
@@ -119,7 +118,7 @@ def _without_truth(model, sd, args) -> dict:
 
 def cmd_long(args) -> int:
     """Ten simulated hours (by default) on one scene without the truth (stability_run), the
-    energy bound from the physics' own range over `--truth-steps`."""
+    energy bound from the physics' states and their projections over `--truth-steps`."""
     from factory.shards import Dataset
     from rollout.models import load_rollout_model
     from rollout.subspace import stability_run

@@ -134,13 +134,14 @@ for f in 32 64; do
     --command "bash jobs/subspace.sh $OUT" --notes "jobs/report_notes_family.md" \
     --cloth-methods "${!cloth}"
 done
-stability() {  # stability FAMILY MODEL TAG
-  timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-$1-heldout" \
-    --model "$OUT/models/$2" --steps 100000 --out "$OUT/stability-$3.json"
+stability() {  # stability FAMILY MODEL TAG [ARGS...]
+  local fam=$1 model=$2 tag=$3; shift 3
+  timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-$fam-heldout" \
+    --model "$OUT/models/$model" --steps 100000 --out "$OUT/stability-$tag.json" "$@"
 }
-long() {  # long FAMILY MODEL TAG
+long() {  # long FAMILY MODEL TAG [SCENE]
   [ -f "$OUT/long-$3.json" ] || timeout 14400 "$BIN/python" jobs/subspace.py long \
-    --heldout "$DATA/family-$1-heldout" --model "$OUT/models/$2" --scene 0 --hours 10 \
+    --heldout "$DATA/family-$1-heldout" --model "$OUT/models/$2" --scene "${4:-0}" --hours 10 \
     --out "$OUT/long-$3.json"
 }
 stability 32 s32-u16 32
@@ -150,15 +151,11 @@ stability 32 s32-u16-long-b1-e8-s4 32-long-band
 stability 32 s32-u16-xl-b1-e8-s4 32-xl-band
 stability 32 s32-u16-xl 32-xl
 # 64x64 beside the truth costs 200 s a scene: every scene without it (finite, stretch, energy)
-timeout 14400 "$BIN/python" jobs/subspace.py stability --without-truth \
-  --heldout "$DATA/family-64-heldout" --model "$OUT/models/s64-u16-xl-b1-e8-s4" --steps 100000 \
-  --out "$OUT/stability-64-xl-band-free.json"
+stability 64 s64-u16-xl-b1-e8-s4 64-xl-band-free --without-truth
 long 32 s32-u16 32
 long 32 s32-u16-b1-e8-s4 32-band
 long 32 s32-u16-long-b1-e8-s4 32-long-band
 long 32 s32-u16-xl-b1-e8-s4 32-xl-band
 long 32 s32-u16-xl 32-xl
 long 64 s64-u16-xl-b1-e8-s4 64-xl-band
-[ -f "$OUT/long-64-xl-band-scene1.json" ] || timeout 14400 "$BIN/python" jobs/subspace.py long \
-  --heldout "$DATA/family-64-heldout" --model "$OUT/models/s64-u16-xl-b1-e8-s4" --scene 1 \
-  --hours 10 --out "$OUT/long-64-xl-band-scene1.json"
+long 64 s64-u16-xl-b1-e8-s4 64-xl-band-scene1 1
