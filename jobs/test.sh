@@ -17,8 +17,16 @@ if ! command -v h5dump >/dev/null; then
 fi
 .venv/bin/ruff check .
 export OMP_NUM_THREADS=1
-echo "== serial pass (pytest; multi-rank jobs launched with .venv/bin/mpiexec)"
-.venv/bin/python -m pytest -q tests
+# the serial pass on SWATCH_TEST_WORKERS pytest-xdist workers (default 2, one a core of the
+# 2-core CI machine; 1 runs in one process): whole files to a worker, so module fixtures are
+# built once; on one core the pass took 15 min on the slowest machine seen, on two about half
+W=${SWATCH_TEST_WORKERS:-2}
+echo "== serial pass (pytest on $W worker(s); multi-rank jobs launched with .venv/bin/mpiexec)"
+if [ "$W" -gt 1 ]; then
+  .venv/bin/python -m pytest -q -n "$W" --dist loadfile tests
+else
+  .venv/bin/python -m pytest -q tests
+fi
 echo "== 2-rank pass (mpiexec -n 2 pytest --with-mpi --only-mpi; rank 0 reports)"
 set +e
 .venv/bin/mpiexec -n 2 sh -c 'if [ "${PMI_RANK:-0}" = 0 ]; then
