@@ -60,6 +60,16 @@ train s64-u16 "$DATA/family-64" "${F64[@]}" \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 "${CACHE[@]}"
 train s64-u16-xl "$DATA/family-64" "${F64[@]}" \
   "${RECIPE[@]}" --unroll 16 --epochs 100 --unroll-epochs 140 --state-noise 0.03 "${CACHE[@]}"
+# ... windows up to 32 model steps (1,600 steps, past the 1,000 the goal is judged at), 200
+# unrolled epochs (26 min on one rank); wider (3x512, 663,168 parameters; 51 min); and longer
+# (150 + 400 epochs, 38 min)
+train s64-u16-x32 "$DATA/family-64" "${F64[@]}" \
+  "${RECIPE[@]}" --unroll 32 --epochs 100 --unroll-epochs 200 --state-noise 0.03 "${CACHE[@]}"
+train s64-u16-x32-h512 "$DATA/family-64" "${F64[@]}" \
+  "${RECIPE[@]}" --unroll 32 --epochs 100 --unroll-epochs 200 --state-noise 0.03 \
+  --hidden 512 "${CACHE[@]}"
+train s64-u16-x32-long "$DATA/family-64" "${F64[@]}" \
+  "${RECIPE[@]}" --unroll 32 --epochs 150 --unroll-epochs 400 --state-noise 0.03 "${CACHE[@]}"
 # ... and two DAgger rounds in the reduced space after it (every 8th train scene)
 train s32-u16-dagger "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 \
@@ -110,6 +120,9 @@ for v in "0.01 8 4" "0.01 2 4" "0.003 2 4"; do
   # shellcheck disable=SC2086
   BAND64+=("$(derive s64-u16-xl $v)")
 done
+for src in s64-u16-x32-long s64-u16-x32-h512; do
+  BAND64+=("$(derive $src 0.01 8 4)")
+done
 
 EVAL=(timeout 14400 "${MPI[@]}" evaluate --steps 1000 --long 100000 --split all --no-progress)
 SWEEP=()
@@ -119,18 +132,28 @@ for m in s32 s32-u16 s32-u16-dagger s32-u32 s32-u32-n05 s32-u16-long s32-u16-xl 
 done
 "${EVAL[@]}" "${SWEEP[@]}" baselines physics-coarse:8 --dataset "$DATA/family-32-heldout" \
   "${BAND32[@]}" --out "$OUT/eval-s32" --long-scenes 2 --max-scenes 16
-# 64x64: the baselines without physics-dt:3 (23-34% at 1,000 steps, 10x the reference's cost)
-"${EVAL[@]}" "$OUT/models/s64-u16" "$OUT/models/s64-u16-xl" "${BAND64[@]}" physics physics-dt:2 \
-  physics-dt:4 physics-coarse:2 physics-coarse:3 physics-coarse:4 physics-coarse:8 physics-coarse:16 \
-  --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64" --long-scenes 1 --max-scenes 8
+# 64x64: the baselines without physics-dt:3 (23-34% at 1,000 steps, 10x the reference's cost);
+# 1,000 steps only (beside the truth 100,000 steps cost 200 s a method: the stability and
+# long jobs below check the models without it); v3: every method timed in one run, the
+# machine otherwise idle (the earlier directories were timed beside training runs)
+M64=()
+for m in s64-u16 s64-u16-xl s64-u16-x32 s64-u16-x32-long s64-u16-x32-h512; do
+  M64+=("$OUT/models/$m")
+done
+"${EVAL[@]}" --long 0 "${M64[@]}" "${BAND64[@]}" physics physics-dt:2 physics-dt:4 \
+  physics-coarse:2 physics-coarse:3 physics-coarse:4 physics-coarse:8 physics-coarse:16 \
+  --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64-v3" --long-scenes 1 --max-scenes 8
 # the cloth figure and the animation: the models the goals are judged on, not the first eight
 CLOTH32=(s32-u16 s32-u16-b1-e8-s4 s32-u16-long s32-u16-xl s32-u16-xl-b1-e8-s4 physics-coarse:2
          physics-dt:2)
-CLOTH64=(s64-u16 s64-u16-xl s64-u16-xl-b1-e8-s4 s64-u16-xl-b1-e2-s4 physics-coarse:2
-         physics-coarse:8)
+CLOTH64=(s64-u16-xl s64-u16-x32-long s64-u16-x32-h512 s64-u16-x32-h512-b1-e8-s4
+         physics-coarse:4 physics-coarse:8)
+EVALDIR32=eval-s32
+EVALDIR64=eval-s64-v3
 for f in 32 64; do
   cloth="CLOTH$f[@]"
-  "$BIN/python" -m swatch report "$OUT/eval-s$f" --out "docs/report-family-$f" \
+  evaldir="EVALDIR$f"
+  "$BIN/python" -m swatch report "$OUT/${!evaldir}" --out "docs/report-family-$f" \
     --command "bash jobs/subspace.sh $OUT" --notes "jobs/report_notes_family.md" \
     --cloth-methods "${!cloth}"
 done
@@ -152,6 +175,10 @@ stability 32 s32-u16-xl-b1-e8-s4 32-xl-band
 stability 32 s32-u16-xl 32-xl
 # 64x64 beside the truth costs 200 s a scene: every scene without it (finite, stretch, energy)
 stability 64 s64-u16-xl-b1-e8-s4 64-xl-band-free --without-truth
+derive s64-u16-x32 0.01 8 4 > /dev/null  # beside the evaluation only
+stability 64 s64-u16-x32-b1-e8-s4 64-x32-band-free --without-truth
+stability 64 s64-u16-x32-long-b1-e8-s4 64-x32-long-band-free --without-truth
+stability 64 s64-u16-x32-h512-b1-e8-s4 64-x32-h512-band-free --without-truth
 long 32 s32-u16 32
 long 32 s32-u16-b1-e8-s4 32-band
 long 32 s32-u16-long-b1-e8-s4 32-long-band
