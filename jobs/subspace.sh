@@ -186,3 +186,4 @@ long 32 s32-u16-xl-b1-e8-s4 32-xl-band
 long 32 s32-u16-xl 32-xl
 long 64 s64-u16-xl-b1-e8-s4 64-xl-band
 long 64 s64-u16-xl-b1-e8-s4 64-xl-band-scene1 1
+long 64 s64-u16-x32-h512-b1-e8-s4 64-x32-h512-band
