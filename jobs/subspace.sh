@@ -143,6 +143,9 @@ done
 "${EVAL[@]}" --long 0 "${M64[@]}" "${BAND64[@]}" physics physics-dt:2 physics-dt:4 \
   physics-coarse:2 physics-coarse:3 physics-coarse:4 physics-coarse:8 physics-coarse:16 \
   --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64-v3" --long-scenes 1 --max-scenes 8
+# ... and 100,000 steps beside the truth on scene 0 for the 3x512 model, with and without the band
+"${EVAL[@]}" "$OUT/models/s64-u16-x32-h512-b1-e8-s4" "$OUT/models/s64-u16-x32-h512" \
+  --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64-v3-long" --long-scenes 1 --max-scenes 1
 # the cloth figure and the animation: the models the goals are judged on, not the first eight
 CLOTH32=(s32-u16 s32-u16-b1-e8-s4 s32-u16-long s32-u16-xl s32-u16-xl-b1-e8-s4 physics-coarse:2
          physics-dt:2)

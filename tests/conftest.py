@@ -4,10 +4,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 
 
-# the longest files start first (one core, `--durations`: preemption 206 s, pipeline 126 s,
-# rollout 97 s of a 924 s pass), so the xdist workers of jobs/test.sh, handed whole files in
-# this order, end together instead of one running a long file alone at the end
-_FIRST = ("test_preemption.py", "test_pipeline.py", "test_rollout.py")
+# the longest files start first, longest first (one core, `--durations`, the 60 slowest
+# tests of a 924 s pass summed per file: preemption 206 s, pipeline 126 s, rollout 97 s, then
+# 64-15 s), so the xdist workers of jobs/test.sh, handed whole files in this order, end
+# together instead of one running a long file alone at the end
+_FIRST = ("test_preemption.py", "test_pipeline.py", "test_rollout.py", "test_reliability.py",
+          "test_bad_input.py", "test_evaluate.py", "test_train_mpi.py", "test_cli.py",
+          "test_generate_mpi.py", "test_forcenet.py", "test_dataset_mpi.py", "test_subspace.py")
 
 
 def _file_rank(item) -> int:
