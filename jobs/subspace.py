@@ -43,9 +43,9 @@ def _one_thread() -> None:
 
 
 def cmd_stability(args) -> int:
-    """`steps` steps on every held-out scene beside the truth (metrics.stable_steps)."""
+    """`steps` steps on every held-out scene beside the truth (metrics.stable_steps), or with
+    `--without-truth` the checks of `long`; a rerun computes only the missing scenes."""
     from factory.shards import Dataset
-    from rollout.engine import rollout
     from rollout.models import load_rollout_model
     from swatch.atomic import write_json_atomic
 
@@ -68,29 +68,37 @@ def cmd_stability(args) -> int:
         if str(i) in res["scenes"]:
             continue
         t0 = time.perf_counter()
-        if args.without_truth:
-            r = res["scenes"][str(i)] = _without_truth(model, ds.read_scene(i), args)
-            write_json_atomic(out, res)
-            print(f"scene {i}: {r['stable_steps']}/{args.steps} ({r['stop_reason'] or 'ok'}), "
-                  f"max stretch {r['max_stretch']:.4g}, energy [{r['energy']['min']:.4g}, "
-                  f"{r['energy']['max']:.4g}] J within [{r['energy_bound'][0]:.4g}, "
-                  f"{r['energy_bound'][1]:.4g}] ({time.perf_counter() - t0:.0f} s)", flush=True)
-            continue
-        r = rollout(model, ds.read_scene(i), n_steps=args.steps, keep_frames=False)
-        res["scenes"][str(i)] = {
-            "stable_steps": r.stable_steps, "stop_reason": r.stop_reason,
-            "rel_rmse_max": float(np.nanmax(r.rmse[:r.stable_steps])) if r.stable_steps else None,
-            "rel_rmse_last": float(r.rmse[r.stable_steps - 1]) if r.stable_steps else None,
-            "max_stretch": float(np.nanmax(r.stretch[:r.stable_steps])) if r.stable_steps
-            else None, "stretch_bound": r.stretch_bound}
+        run = _without_truth if args.without_truth else _beside_truth
+        r = res["scenes"][str(i)] = run(model, ds.read_scene(i), args)
         write_json_atomic(out, res)
-        print(f"scene {i}: stable {r.stable_steps}/{args.steps} ({r.stop_reason or 'ok'}), "
-              f"max rel_rmse {res['scenes'][str(i)]['rel_rmse_max']:.3g}, max stretch "
-              f"{res['scenes'][str(i)]['max_stretch']:.4g} ({time.perf_counter() - t0:.0f} s)",
-              flush=True)
+        print(f"scene {i}: {_summary(r, args)} ({time.perf_counter() - t0:.0f} s)", flush=True)
     st = [v["stable_steps"] for v in res["scenes"].values()]
     print(f"{sum(s == args.steps for s in st)}/{len(st)} scenes stable for {args.steps} steps")
     return 0
+
+
+def _beside_truth(model, sd, args) -> dict:
+    """One scene of `stability`: the rollout beside the truth (metrics.stable_steps)."""
+    from rollout.engine import rollout
+
+    r = rollout(model, sd, n_steps=args.steps, keep_frames=False)
+    n = r.stable_steps
+    return {"stable_steps": n, "stop_reason": r.stop_reason,
+            "rel_rmse_max": float(np.nanmax(r.rmse[:n])) if n else None,
+            "rel_rmse_last": float(r.rmse[n - 1]) if n else None,
+            "max_stretch": float(np.nanmax(r.stretch[:n])) if n else None,
+            "stretch_bound": r.stretch_bound}
+
+
+def _summary(r: dict, args) -> str:
+    """One scene's line of `stability`: the steps held, and the error or the energy."""
+    if args.without_truth:
+        lo, hi = r["energy_bound"]
+        return (f"{r['stable_steps']}/{args.steps} ({r['stop_reason'] or 'ok'}), max stretch "
+                f"{r['max_stretch']:.4g}, energy [{r['energy']['min']:.4g}, "
+                f"{r['energy']['max']:.4g}] J within [{lo:.4g}, {hi:.4g}]")
+    return (f"stable {r['stable_steps']}/{args.steps} ({r['stop_reason'] or 'ok'}), max "
+            f"rel_rmse {r['rel_rmse_max']:.3g}, max stretch {r['max_stretch']:.4g}")
 
 
 def _energy_bound(scene, truth_steps: int, model) -> tuple[dict, tuple[float, float]]:

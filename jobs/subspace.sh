@@ -124,14 +124,14 @@ for src in s64-u16-x32-long s64-u16-x32-h512; do
   BAND64+=("$(derive $src 0.01 8 4)")
 done
 
-EVAL=(timeout 14400 "${MPI[@]}" evaluate --steps 1000 --long 100000 --split all --no-progress)
+EVAL=(timeout 14400 "${MPI[@]}" evaluate --steps 1000 --split all --no-progress)
 SWEEP=()
 for m in s32 s32-u16 s32-u16-dagger s32-u32 s32-u32-n05 s32-u16-long s32-u16-xl s32-c16 s32-c32 s32-c128 \
          s32-k20 s32-k100 s32-h64 s32-h128; do
   [ -f "$OUT/models/$m/model.json" ] && SWEEP+=("$OUT/models/$m")
 done
-"${EVAL[@]}" "${SWEEP[@]}" baselines physics-coarse:8 --dataset "$DATA/family-32-heldout" \
-  "${BAND32[@]}" --out "$OUT/eval-s32" --long-scenes 2 --max-scenes 16
+"${EVAL[@]}" --long 100000 "${SWEEP[@]}" baselines physics-coarse:8 "${BAND32[@]}" \
+  --dataset "$DATA/family-32-heldout" --out "$OUT/eval-s32" --long-scenes 2 --max-scenes 16
 # 64x64: the baselines without physics-dt:3 (23-34% at 1,000 steps, 10x the reference's cost);
 # 1,000 steps only (beside the truth 100,000 steps cost 200 s a method: the stability and
 # long jobs below check the models without it); v3: every method timed in one run, the
@@ -144,22 +144,20 @@ done
   physics-coarse:2 physics-coarse:3 physics-coarse:4 physics-coarse:8 physics-coarse:16 \
   --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64-v3" --long-scenes 1 --max-scenes 8
 # ... and 100,000 steps beside the truth on scene 0 for the 3x512 model, with and without the band
-"${EVAL[@]}" "$OUT/models/s64-u16-x32-h512-b1-e8-s4" "$OUT/models/s64-u16-x32-h512" \
-  --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64-v3-long" --long-scenes 1 --max-scenes 1
+"${EVAL[@]}" --long 100000 "$OUT/models/s64-u16-x32-h512-b1-e8-s4" \
+  "$OUT/models/s64-u16-x32-h512" --dataset "$DATA/family-64-heldout" \
+  --out "$OUT/eval-s64-v3-long" --long-scenes 1 --max-scenes 1
 # the cloth figure and the animation: the models the goals are judged on, not the first eight
-CLOTH32=(s32-u16 s32-u16-b1-e8-s4 s32-u16-long s32-u16-xl s32-u16-xl-b1-e8-s4 physics-coarse:2
-         physics-dt:2)
-CLOTH64=(s64-u16-xl s64-u16-x32-long s64-u16-x32-h512 s64-u16-x32-h512-b1-e8-s4
-         physics-coarse:4 physics-coarse:8)
-EVALDIR32=eval-s32
-EVALDIR64=eval-s64-v3
-for f in 32 64; do
-  cloth="CLOTH$f[@]"
-  evaldir="EVALDIR$f"
-  "$BIN/python" -m swatch report "$OUT/${!evaldir}" --out "docs/report-family-$f" \
+report() {  # report FAMILY EVALDIR CLOTH_METHOD...
+  local fam=$1 evaldir=$2; shift 2
+  "$BIN/python" -m swatch report "$OUT/$evaldir" --out "docs/report-family-$fam" \
     --command "bash jobs/subspace.sh $OUT" --notes "jobs/report_notes_family.md" \
-    --cloth-methods "${!cloth}"
-done
+    --cloth-methods "$@"
+}
+report 32 eval-s32 s32-u16 s32-u16-b1-e8-s4 s32-u16-long s32-u16-xl s32-u16-xl-b1-e8-s4 \
+  physics-coarse:2 physics-dt:2
+report 64 eval-s64-v3 s64-u16-xl s64-u16-x32-long s64-u16-x32-h512 s64-u16-x32-h512-b1-e8-s4 \
+  physics-coarse:4 physics-coarse:8
 stability() {  # stability FAMILY MODEL TAG [ARGS...]
   local fam=$1 model=$2 tag=$3; shift 3
   timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-$fam-heldout" \
