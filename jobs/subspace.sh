@@ -70,6 +70,18 @@ train s64-u16-x32-h512 "$DATA/family-64" "${F64[@]}" \
   --hidden 512 "${CACHE[@]}"
 train s64-u16-x32-long "$DATA/family-64" "${F64[@]}" \
   "${RECIPE[@]}" --unroll 32 --epochs 150 --unroll-epochs 400 --state-noise 0.03 "${CACHE[@]}"
+# ... one network evaluation per K = 100 and 200 steps instead of 50 (half and a quarter of
+# the cost a simulated second), windows up to the same 1,600 solver steps (16 and 8 model
+# steps): 3x512 and the longer-trained 3x256 (9-24 min on one rank)
+F64K100=(--components 64 --k-steps 100 --basis-stride 2)
+train s64-k100-x16-h512 "$DATA/family-64" "${F64K100[@]}" \
+  "${RECIPE[@]}" --unroll 16 --epochs 100 --unroll-epochs 200 --state-noise 0.03 \
+  --hidden 512 "${CACHE[@]}"
+train s64-k100-x16-long "$DATA/family-64" "${F64K100[@]}" \
+  "${RECIPE[@]}" --unroll 16 --epochs 150 --unroll-epochs 400 --state-noise 0.03 "${CACHE[@]}"
+train s64-k200-x8-h512 "$DATA/family-64" --components 64 --k-steps 200 --basis-stride 2 \
+  "${RECIPE[@]}" --unroll 8 --epochs 100 --unroll-epochs 200 --state-noise 0.03 \
+  --hidden 512 "${CACHE[@]}"
 # ... and two DAgger rounds in the reduced space after it (every 8th train scene)
 train s32-u16-dagger "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --unroll 16 --unroll-epochs 40 --state-noise 0.03 \
@@ -123,6 +135,11 @@ done
 for src in s64-u16-x32-long s64-u16-x32-h512; do
   BAND64+=("$(derive $src 0.01 8 4)")
 done
+# K = 100: the band every 4th evaluation, the same 400 solver steps as every 8th at K = 50
+BAND64K=()
+for src in s64-k100-x16-h512 s64-k100-x16-long; do
+  BAND64K+=("$(derive $src 0.01 4 4)")
+done
 
 EVAL=(timeout 14400 "${MPI[@]}" evaluate --steps 1000 --split all --no-progress)
 SWEEP=()
@@ -143,6 +160,17 @@ done
 "${EVAL[@]}" --long 0 "${M64[@]}" "${BAND64[@]}" physics physics-dt:2 physics-dt:4 \
   physics-coarse:2 physics-coarse:3 physics-coarse:4 physics-coarse:8 physics-coarse:16 \
   --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64-v3" --long-scenes 1 --max-scenes 8
+# v4: all 24 held-out scenes (the 8 of v3 are a sample of them: the model's median there is
+# 0.81%, over all 24 0.45%), the K = 100 and 200 models beside the K = 50 ones, every method
+# timed in one run on the otherwise idle machine
+M64K=()
+for m in s64-u16-x32-long s64-u16-x32-h512 s64-k100-x16-h512 s64-k100-x16-long s64-k200-x8-h512; do
+  M64K+=("$OUT/models/$m")
+done
+"${EVAL[@]}" --long 0 "${M64K[@]}" "$OUT/models/s64-u16-x32-h512-b1-e8-s4" "${BAND64K[@]}" \
+  physics physics-dt:2 physics-dt:4 physics-coarse:2 physics-coarse:3 physics-coarse:4 \
+  physics-coarse:8 physics-coarse:16 --dataset "$DATA/family-64-heldout" \
+  --out "$OUT/eval-s64-v4" --long-scenes 1 --max-scenes 24
 # ... and 100,000 steps beside the truth on scene 0 for the 3x512 model, with and without the band
 "${EVAL[@]}" --long 100000 "$OUT/models/s64-u16-x32-h512-b1-e8-s4" \
   "$OUT/models/s64-u16-x32-h512" --dataset "$DATA/family-64-heldout" \
@@ -156,8 +184,8 @@ report() {  # report FAMILY EVALDIR CLOTH_METHOD...
 }
 report 32 eval-s32 s32-u16 s32-u16-b1-e8-s4 s32-u16-long s32-u16-xl s32-u16-xl-b1-e8-s4 \
   physics-coarse:2 physics-dt:2
-report 64 eval-s64-v3 s64-u16-xl s64-u16-x32-long s64-u16-x32-h512 s64-u16-x32-h512-b1-e8-s4 \
-  physics-coarse:4 physics-coarse:8
+report 64 eval-s64-v4 s64-u16-x32-h512 s64-k100-x16-long s64-k100-x16-h512 \
+  s64-k100-x16-h512-b1-e4-s4 physics-coarse:4 physics-coarse:8
 stability() {  # stability FAMILY MODEL TAG [ARGS...]
   local fam=$1 model=$2 tag=$3; shift 3
   timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-$fam-heldout" \
