@@ -140,6 +140,9 @@ BAND64K=()
 for src in s64-k100-x16-h512 s64-k100-x16-long; do
   BAND64K+=("$(derive $src 0.01 4 4)")
 done
+# ... and every evaluation (every key frame), up to 10 sweeps: the band that holds the windy
+# scenes (docs/subspace.md, "family-64 at K = 100")
+BAND64K+=("$(derive s64-k100-x16-h512 0.01 1 10)" "$(derive s64-k100-x16-long 0.01 1 4)")
 
 EVAL=(timeout 14400 "${MPI[@]}" evaluate --steps 1000 --split all --no-progress)
 SWEEP=()
@@ -162,7 +165,8 @@ done
   --dataset "$DATA/family-64-heldout" --out "$OUT/eval-s64-v3" --long-scenes 1 --max-scenes 8
 # v4: all 24 held-out scenes (the 8 of v3 are a sample of them: the model's median there is
 # 0.81%, over all 24 0.45%), the K = 100 and 200 models beside the K = 50 ones, every method
-# timed in one run on the otherwise idle machine
+# timed in one run on the otherwise idle machine (the two band-every-evaluation variants were
+# added by a second run of this line, also on the idle machine)
 M64K=()
 for m in s64-u16-x32-long s64-u16-x32-h512 s64-k100-x16-h512 s64-k100-x16-long s64-k200-x8-h512; do
   M64K+=("$OUT/models/$m")
@@ -208,6 +212,12 @@ derive s64-u16-x32 0.01 8 4 > /dev/null  # beside the evaluation only
 stability 64 s64-u16-x32-b1-e8-s4 64-x32-band-free --without-truth
 stability 64 s64-u16-x32-long-b1-e8-s4 64-x32-long-band-free --without-truth
 stability 64 s64-u16-x32-h512-b1-e8-s4 64-x32-h512-band-free --without-truth
+stability 64 s64-k100-x16-h512-b1-e4-s4 64-k100-h512-band-free --without-truth
+stability 64 s64-k100-x16-long-b1-e4-s4 64-k100-long-band-free --without-truth
+derive s64-k100-x16-long 0.003 4 4 > /dev/null  # beside the evaluation only
+stability 64 s64-k100-x16-long-b03-e4-s4 64-k100-long-b03-free --without-truth
+stability 64 s64-k100-x16-long-b1-e1-s4 64-k100-long-b1-e1-free --without-truth
+stability 64 s64-k100-x16-h512-b1-e1-s10 64-k100-h512-b1-e1-s10-free --without-truth
 long 32 s32-u16 32
 long 32 s32-u16-b1-e8-s4 32-band
 long 32 s32-u16-long-b1-e8-s4 32-long-band
@@ -216,3 +226,4 @@ long 32 s32-u16-xl 32-xl
 long 64 s64-u16-xl-b1-e8-s4 64-xl-band
 long 64 s64-u16-xl-b1-e8-s4 64-xl-band-scene1 1
 long 64 s64-u16-x32-h512-b1-e8-s4 64-x32-h512-band
+long 64 s64-k100-x16-h512-b1-e1-s10 64-k100-h512-b1-e1-s10
