@@ -179,6 +179,10 @@ done
 "${EVAL[@]}" --long 100000 "$OUT/models/s64-u16-x32-h512-b1-e8-s4" \
   "$OUT/models/s64-u16-x32-h512" --dataset "$DATA/family-64-heldout" \
   --out "$OUT/eval-s64-v3-long" --long-scenes 1 --max-scenes 1
+# ... and the K = 100 3x512 with the band on every key frame and without it
+"${EVAL[@]}" --long 100000 "$OUT/models/s64-k100-x16-h512-b1-e1-s10" \
+  "$OUT/models/s64-k100-x16-h512" --dataset "$DATA/family-64-heldout" \
+  --out "$OUT/eval-s64-v4-long" --long-scenes 1 --max-scenes 1
 # the cloth figure and the animation: the models the goals are judged on, not the first eight
 report() {  # report FAMILY EVALDIR CLOTH_METHOD...
   local fam=$1 evaldir=$2; shift 2
