@@ -72,14 +72,14 @@ train s64-u16-x32-long "$DATA/family-64" "${F64[@]}" \
   "${RECIPE[@]}" --unroll 32 --epochs 150 --unroll-epochs 400 --state-noise 0.03 "${CACHE[@]}"
 # ... one network evaluation per K = 100 and 200 steps instead of 50 (half and a quarter of
 # the cost a simulated second), windows up to the same 1,600 solver steps (16 and 8 model
-# steps): 3x512 and the longer-trained 3x256 (9-24 min on one rank)
-F64K100=(--components 64 --k-steps 100 --basis-stride 2)
-train s64-k100-x16-h512 "$DATA/family-64" "${F64K100[@]}" \
+# steps): 3x512 and the longer-trained 3x256 (29-39 min on one rank; a later --k-steps
+# wins over F64's, as --hidden and --unroll do over RECIPE's)
+train s64-k100-x16-h512 "$DATA/family-64" "${F64[@]}" --k-steps 100 \
   "${RECIPE[@]}" --unroll 16 --epochs 100 --unroll-epochs 200 --state-noise 0.03 \
   --hidden 512 "${CACHE[@]}"
-train s64-k100-x16-long "$DATA/family-64" "${F64K100[@]}" \
+train s64-k100-x16-long "$DATA/family-64" "${F64[@]}" --k-steps 100 \
   "${RECIPE[@]}" --unroll 16 --epochs 150 --unroll-epochs 400 --state-noise 0.03 "${CACHE[@]}"
-train s64-k200-x8-h512 "$DATA/family-64" --components 64 --k-steps 200 --basis-stride 2 \
+train s64-k200-x8-h512 "$DATA/family-64" "${F64[@]}" --k-steps 200 \
   "${RECIPE[@]}" --unroll 8 --epochs 100 --unroll-epochs 200 --state-noise 0.03 \
   --hidden 512 "${CACHE[@]}"
 # ... and two DAgger rounds in the reduced space after it (every 8th train scene)
@@ -193,7 +193,7 @@ report() {  # report FAMILY EVALDIR CLOTH_METHOD...
 report 32 eval-s32 s32-u16 s32-u16-b1-e8-s4 s32-u16-long s32-u16-xl s32-u16-xl-b1-e8-s4 \
   physics-coarse:2 physics-dt:2
 report 64 eval-s64-v4 s64-u16-x32-h512 s64-k100-x16-long s64-k100-x16-h512 \
-  s64-k100-x16-h512-b1-e4-s4 physics-coarse:4 physics-coarse:8
+  s64-k100-x16-h512-b1-e1-s10 physics-coarse:2 physics-coarse:8
 stability() {  # stability FAMILY MODEL TAG [ARGS...]
   local fam=$1 model=$2 tag=$3; shift 3
   timeout 14400 "$BIN/python" jobs/subspace.py stability --heldout "$DATA/family-$fam-heldout" \
