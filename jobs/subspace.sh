@@ -97,6 +97,11 @@ train s32-u16-long "$DATA/family-32" "${F32[@]}" \
 train s32-u16-xl "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --unroll 16 --epochs 100 --unroll-epochs 140 --state-noise 0.03 \
   "${CACHE[@]}"
+# ... and at K = 100 (the family-64 lever; worse on these 2 s trajectories: 16 x 100 steps
+# leave few window starts)
+train s32-k100-xl "$DATA/family-32" "${F32[@]}" \
+  "${RECIPE[@]}" --unroll 16 --epochs 100 --unroll-epochs 140 --state-noise 0.03 \
+  "${CACHE[@]}" --k-steps 100
 train s32-c16 "$DATA/family-32" --components 16 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s32-c32 "$DATA/family-32" --components 32 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
 train s32-c128 "$DATA/family-32" --components 128 --k-steps 50 --basis-stride 4 "${RECIPE[@]}"
@@ -107,13 +112,19 @@ train s32-h64 "$DATA/family-32" "${F32[@]}" \
 train s32-h128 "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --hidden 128
 
-derive() {  # derive SOURCE EPS EVERY SWEEPS: OUT/models/SOURCE-b<eps%>-e<EVERY>-s<SWEEPS>
-  local src=$1 eps=$2 every=$3 sweeps=$4 tag
+derive() {  # derive SOURCE EPS EVERY SWEEPS [TETHER]:
+  #   OUT/models/SOURCE-b<eps%>-e<EVERY>-s<SWEEPS>[-t<tether%>]
+  local src=$1 eps=$2 every=$3 sweeps=$4 tether=${5:-} tag extra=()
   tag=$("$BIN/python" -c "print(f'{100 * $eps:g}'.replace('0.', '0'))")
   local name="$src-b$tag-e$every-s$sweeps"
+  if [ -n "$tether" ]; then
+    name+="-t$("$BIN/python" -c "print(f'{100 * $tether:g}'.replace('0.', '0'))")"
+    extra=(--project-tether "$tether")
+  fi
   [ -f "$OUT/models/$name/model.json" ] && { echo "$OUT/models/$name"; return 0; }
   "$BIN/python" -m swatch derive "$OUT/models/$src" --out "$OUT/models/$name" \
-    --project-strain "$eps" --project-every "$every" --project-sweeps "$sweeps" >&2
+    --project-strain "$eps" --project-every "$every" --project-sweeps "$sweeps" \
+    "${extra[@]}" >&2
   echo "$OUT/models/$name"
 }
 BAND32=()
@@ -122,10 +133,19 @@ for v in "0.01 1 10" "0.01 8 4" "0.003 2 4"; do
   BAND32+=("$(derive s32-u16 $v)")
 done
 for src in s32-u16-xl; do
-  for v in "0.01 8 4" "0.003 2 4"; do
+  # ... the last three: the band every key frame (10 or 4 sweeps) and every 2nd, the settings
+  # that hold every held-out scene (docs/subspace.md, "family-32: the band on every key frame")
+  for v in "0.01 8 4" "0.003 2 4" "0.01 1 10" "0.01 1 4" "0.01 2 4"; do
     # shellcheck disable=SC2086
     BAND32+=("$(derive $src $v)")
   done
+done
+BAND32K=("$(derive s32-k100-xl 0.01 1 10)")
+# ... with tethers (every free vertex within 1% of its rest distance from each pin: the sag
+# the K = 100 network leaves on scene 8; docs/subspace.md, "Tethers")
+for v in "0.01 1 10 0.01" "0.01 1 4 0.01" "0.01 2 4 0.01" "0.01 2 4 0.03"; do
+  # shellcheck disable=SC2086
+  BAND32K+=("$(derive s32-k100-xl $v)")
 done
 BAND64=("$(derive s64-u16 0.01 8 4)")
 for v in "0.01 8 4" "0.01 2 4" "0.003 2 4"; do
@@ -152,6 +172,17 @@ for m in s32 s32-u16 s32-u16-dagger s32-u32 s32-u32-n05 s32-u16-long s32-u16-xl 
 done
 "${EVAL[@]}" --long 100000 "${SWEEP[@]}" baselines physics-coarse:8 "${BAND32[@]}" \
   --dataset "$DATA/family-32-heldout" --out "$OUT/eval-s32" --long-scenes 2 --max-scenes 16
+# v2: the band on every key frame for the K = 50 and K = 100 models beside the physics, on the
+# same 16 scenes (the sweep's models are in eval-s32), timed in one 2-rank run on the
+# otherwise idle machine; the three tether models were added by a second, 1-rank run of this
+# line beside a stability run
+X32=()
+for m in s32-u16-xl s32-u16-xl-b1-e8-s4 s32-u16-xl-b1-e1-s10 s32-u16-xl-b1-e1-s4 \
+         s32-u16-xl-b1-e2-s4 s32-k100-xl; do
+  X32+=("$OUT/models/$m")
+done
+"${EVAL[@]}" --long 100000 baselines physics-coarse:8 "${X32[@]}" "${BAND32K[@]}" \
+  --dataset "$DATA/family-32-heldout" --out "$OUT/eval-s32-v2" --long-scenes 2 --max-scenes 16
 # 64x64: the baselines without physics-dt:3 (23-34% at 1,000 steps, 10x the reference's cost);
 # 1,000 steps only (beside the truth 100,000 steps cost 200 s a method: the stability and
 # long jobs below check the models without it); v3: every method timed in one run, the
@@ -192,6 +223,8 @@ report() {  # report FAMILY EVALDIR CLOTH_METHOD...
 }
 report 32 eval-s32 s32-u16 s32-u16-b1-e8-s4 s32-u16-long s32-u16-xl s32-u16-xl-b1-e8-s4 \
   physics-coarse:2 physics-dt:2
+# ... and v2's (the band on every key frame, K = 50 and 100): docs/report-family-32-v2
+report 32-v2 eval-s32-v2 s32-k100-xl-b1-e2-s4-t1 s32-k100-xl s32-u16-xl-b1-e1-s4 physics-coarse:2
 report 64 eval-s64-v4 s64-u16-x32-h512 s64-k100-x16-long s64-k100-x16-h512 \
   s64-k100-x16-h512-b1-e1-s10 physics-coarse:2 physics-coarse:8
 stability() {  # stability FAMILY MODEL TAG [ARGS...]
@@ -210,6 +243,21 @@ derive s32-u16-long 0.01 8 4 > /dev/null  # beside the evaluation only
 stability 32 s32-u16-long-b1-e8-s4 32-long-band
 stability 32 s32-u16-xl-b1-e8-s4 32-xl-band
 stability 32 s32-u16-xl 32-xl
+# the band on every key frame (every 2nd for -e2): beside the truth and without it (as 64x64)
+stability 32 s32-u16-xl-b1-e1-s10 32-xl-b1-e1-s10
+stability 32 s32-k100-xl-b1-e1-s10 32-k100-xl-b1-e1-s10
+stability 32 s32-k100-xl-b1-e2-s4-t1 32-k100-xl-b1-e2-s4-t1
+derive s32-u16-xl 0.01 8 4 0.01 > /dev/null  # beside the evaluation only: tethers with a
+derive s32-u16-xl 0.01 4 4 0.01 > /dev/null  # sparser band at K = 50
+derive s32-k100-xl 0.01 2 4 0.1 > /dev/null  # ... and tethers at the solver's 10% limit
+derive s32-k100-xl 0.01 1 4 0.1 > /dev/null
+for m in s32-u16-xl-b1-e1-s10 s32-u16-xl-b1-e1-s4 s32-u16-xl-b1-e2-s4 s32-u16-xl-b1-e8-s4 \
+         s32-u16-xl-b1-e8-s4-t1 s32-u16-xl-b1-e4-s4-t1 s32-k100-xl-b1-e1-s10 \
+         s32-k100-xl-b1-e2-s4-t1 s32-k100-xl-b1-e1-s4-t1 s32-k100-xl-b1-e2-s4-t3 \
+         s32-k100-xl-b1-e2-s4-t10 s32-k100-xl-b1-e1-s4-t10; do
+  tag=${m#s32-u16-}
+  stability 32 "$m" "32-${tag#s32-}-free" --without-truth
+done
 # 64x64 beside the truth costs 200 s a scene: every scene without it (finite, stretch, energy)
 stability 64 s64-u16-xl-b1-e8-s4 64-xl-band-free --without-truth
 derive s64-u16-x32 0.01 8 4 > /dev/null  # beside the evaluation only
@@ -227,6 +275,9 @@ long 32 s32-u16-b1-e8-s4 32-band
 long 32 s32-u16-long-b1-e8-s4 32-long-band
 long 32 s32-u16-xl-b1-e8-s4 32-xl-band
 long 32 s32-u16-xl 32-xl
+long 32 s32-u16-xl-b1-e1-s10 32-xl-b1-e1-s10
+long 32 s32-u16-xl-b1-e1-s4 32-xl-b1-e1-s4
+long 32 s32-k100-xl-b1-e2-s4-t1 32-k100-xl-b1-e2-s4-t1
 long 64 s64-u16-xl-b1-e8-s4 64-xl-band
 long 64 s64-u16-xl-b1-e8-s4 64-xl-band-scene1 1
 long 64 s64-u16-x32-h512-b1-e8-s4 64-x32-h512-band

@@ -1,6 +1,7 @@
 """`swatch derive`: a model directory from a trained one with rollout-only settings changed.
 
     swatch derive MODEL --out NEW --project-strain 0.01 [--project-every M] [--project-sweeps S]
+                  [--project-tether T]
     swatch derive MODEL --out NEW --no-project
 
 Some of a model's parameters act only when it is rolled out (the subspace model's strain band,
@@ -70,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="subspace: apply the band every M network evaluations (1)")
     p.add_argument("--project-sweeps", type=int, metavar="S",
                    help="subspace: at most S Gauss-Seidel sweeps per projection (10)")
+    p.add_argument("--project-tether", type=float, metavar="T",
+                   help="subspace: tethers in the band, every free vertex within 1 + T of its "
+                        "rest distance from each pin (e.g. 0.01; default none)")
     return p
 
 
@@ -80,6 +84,10 @@ def main(argv: list[str] | None = None) -> int:
         changes["project_every"] = args.project_every
     if args.project_sweeps is not None:
         changes["project_sweeps"] = args.project_sweeps
+    if args.project_tether is not None:
+        changes["project_tether"] = args.project_tether
+    elif args.no_project:
+        changes["project_tether"] = None
     doc = derive(args.model, args.out, changes)
     print(f"{args.out} ({doc['kind']}, from {args.model}): "
           + ", ".join(f"{k}={v}" for k, v in doc["derived_from"]["changed"].items()))

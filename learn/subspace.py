@@ -33,7 +33,9 @@ Rollout-only parameters (`ROLLOUT_PARAMS`, changed without retraining by `swatch
 `project_strain` eps, `project_every` M, `project_sweeps` S keep the decoded cloth's
 structural and shear springs within 1 +- eps of rest every M evaluations (at most S
 Gauss-Seidel sweeps, then the positions are re-encoded; `rollout.strain_band`): the
-state-space bound that keeps the model stable where training alone did not.
+state-space bound that keeps the model stable where training alone did not;
+`project_tether` t adds tethers to it (every free vertex within 1 + t of its rest distance
+from each pin, before the sweeps).
 
 Inference runs in numpy float32 (measured: a 3x256 MLP on one vector takes 22 us in numpy
 against 50 us through torch's per-call overhead); training in torch float32.
@@ -66,7 +68,7 @@ STATES = ("velocity", "history")
 CACHE_COMPONENTS = 256
 #: parameters of the rollout only (`rollout.strain_band`): training ignores them, so a trained
 #: model takes other values without retraining (`swatch derive`)
-ROLLOUT_PARAMS = ("project_strain", "project_every", "project_sweeps")
+ROLLOUT_PARAMS = ("project_strain", "project_every", "project_sweeps", "project_tether")
 
 
 def state_rows(state: str, q: np.ndarray, qd: np.ndarray, k: int) -> np.ndarray:
@@ -114,7 +116,8 @@ class SubspaceModel:
                  dagger_every: int = 1000, dagger_window: int = 4, dagger_epochs: int = 10,
                  dagger_scene_stride: int = 4, dagger_max_stretch: float = 2.0,
                  project_strain: float | None = None, project_every: int = 1,
-                 project_sweeps: int = 10, seed: int = 0, backend: str = "mpi"):
+                 project_sweeps: int = 10, project_tether: float | None = None,
+                 seed: int = 0, backend: str = "mpi"):
         self.n_components = n_components
         self.energy = energy
         self.k_steps = k_steps
@@ -146,6 +149,7 @@ class SubspaceModel:
         self.project_strain = project_strain
         self.project_every = project_every
         self.project_sweeps = project_sweeps
+        self.project_tether = project_tether
         self.seed = seed
         self.backend = backend
 
@@ -155,7 +159,7 @@ class SubspaceModel:
                "basis_method", "velocity_weight", "component_weight", "dagger_rounds",
                "dagger_horizon", "dagger_every", "dagger_window", "dagger_epochs",
                "dagger_scene_stride", "dagger_max_stretch", "project_strain", "project_every",
-               "project_sweeps", "seed", "backend")
+               "project_sweeps", "project_tether", "seed", "backend")
 
     def get_params(self) -> dict:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -171,13 +175,22 @@ class SubspaceModel:
         """The strain band's settings as the rollout records them, or None without one."""
         if self.project_strain is None:
             return None
-        return {"eps": float(self.project_strain), "every": int(self.project_every),
-                "sweeps": int(self.project_sweeps)}
+        out = {"eps": float(self.project_strain), "every": int(self.project_every),
+               "sweeps": int(self.project_sweeps)}
+        if self.project_tether is not None:
+            out["tether"] = float(self.project_tether)
+        return out
 
     def check_projection(self) -> None:
         """A clear error for a strain band the rollout cannot apply."""
         if self.project_strain is None:
+            if self.project_tether is not None:
+                raise ValueError("subspace: project_tether is part of the strain band: set "
+                                 "project_strain too")
             return
+        if self.project_tether is not None and not 0.0 <= float(self.project_tether) < 1.0:
+            raise ValueError(f"subspace: project_tether must be in [0, 1) (a strain, e.g. "
+                             f"0.01), got {self.project_tether!r}")
         if not 0.0 < float(self.project_strain) < 1.0:
             raise ValueError(f"subspace: project_strain must be in (0, 1) (a strain, e.g. "
                              f"0.01), got {self.project_strain!r}")

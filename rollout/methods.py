@@ -139,6 +139,8 @@ def model_capacity(meta: dict) -> dict:
         if p.get("project_strain") is not None:  # the strain band: eps / every / sweeps
             cap["band"] = (f"{float(p['project_strain']):g}/{int(p.get('project_every', 1))}"
                            f"/{int(p.get('project_sweeps', 10))}")
+            if p.get("project_tether") is not None:  # ... and its tethers' slack
+                cap["band"] += f"/t{float(p['project_tether']):g}"
     return cap
 
 

@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_subspace import fam, swatch, trained  # noqa: E402,F401  (module fixtures)
 
 from factory import cloth  # noqa: E402
-from rollout.strain_band import StrainBand  # noqa: E402
+from rollout.strain_band import StrainBand, _tether  # noqa: E402
 
 
 def band_springs(rows, cols, h):
@@ -58,6 +58,44 @@ def test_the_band_holds_every_spring_and_leaves_pins_and_inner_states_alone():
                            "mean_sweeps": 1.0, "unconverged": 1}
     with pytest.raises(ValueError, match="eps"):
         StrainBand(rows, cols, h, pinned, eps=0.0)
+
+
+def test_tethers_pull_a_sagging_cloth_back_to_its_pins_at_once():
+    """A cloth stretched 20% away from its two pinned corners (every spring 20% long, the
+    sag Gauss-Seidel fixes a few springs a sweep): with tethers one projection puts every
+    free vertex within 1 + t of its rest distance from each pin, which the sweeps alone do
+    not; pins stay put and a state within its tethers is left alone."""
+    rows = cols = 12
+    h = 0.025
+    pinned = np.zeros(rows * cols, bool)
+    pinned[[0, cols - 1]] = True
+    r, c = np.divmod(np.arange(rows * cols), cols)
+    rest = np.stack([c * h, -r * h, np.zeros(rows * cols)], axis=1)
+    x = rest.copy()
+    x[:, 1] *= 1.2  # 20% longer down the cloth; the top row (and the pins) where they were
+    dist = np.hypot(r[:, None] - r[[0, cols - 1]][None, :],
+                    c[:, None] - c[[0, cols - 1]][None, :]) * h  # (V, pins) rest distances
+
+    def worst_reach(y):  # largest |x_v - x_p| / rest distance over free vertices and pins
+        d = np.linalg.norm(y[:, None, :] - y[None, [0, cols - 1], :], axis=2)
+        return float((d[~pinned] / dist[~pinned]).max())
+
+    assert worst_reach(x) > 1.15
+    plain = StrainBand(rows, cols, h, pinned, eps=0.01, sweeps=1)
+    tied = StrainBand(rows, cols, h, pinned, eps=0.01, sweeps=1, tether=0.01)
+    a, b = plain(x.copy()), tied(x.copy())
+    assert worst_reach(a) > 1.1  # one sweep without tethers leaves most of the sag
+    assert worst_reach(b) < 1.03  # the tethers, then a sweep that moves vertices by ~eps
+    t = x.copy()  # the tether pass alone puts every vertex within its reach exactly
+    _tether(t, tied.pins, tied.free, tied.reach, 100)
+    assert worst_reach(t) <= 1.01 * (1 + 1e-4) + 1e-12
+    assert np.array_equal(b[pinned], x[pinned])
+    st = tied.stats()
+    assert st["tether"] == 0.01 and st["tethered_per_projection"] > 0.5 * (rows - 1) * cols
+    # the rest state is inside every tether and the band: untouched, bit for bit
+    assert np.array_equal(tied(rest.copy()), rest)
+    with pytest.raises(ValueError, match="tether"):
+        StrainBand(rows, cols, h, pinned, eps=0.01, tether=1.5)
 
 
 def drifting(loaded, push: float):
@@ -130,6 +168,13 @@ def test_derive_keeps_the_weights_and_changes_only_rollout_parameters(trained, t
     plain_m, band_m = EngineMethod(trained.path), EngineMethod(out)
     assert (plain_m.family, band_m.family) == ("subspace", "subspace-band")
     assert "band" not in plain_m.capacity and band_m.capacity["band"] == "0.02/3/10"
+    tied = derive(out, tmp_path / "tied", {"project_tether": 0.01})
+    assert tied["params"]["project_tether"] == 0.01
+    assert EngineMethod(tmp_path / "tied").capacity["band"] == "0.02/3/10/t0.01"
+    assert load_model(tmp_path / "tied").estimator.band_settings() == {
+        "eps": 0.02, "every": 3, "sweeps": 10, "tether": 0.01}
+    with pytest.raises(ValueError, match="project_tether is part of the strain band"):
+        derive(trained.path, tmp_path / "t", {"project_tether": 0.01})
     assert band_m.fingerprint() != plain_m.fingerprint()
     # a derive of a derived model still names the trained one; --no-project undoes the band
     again = derive(out, tmp_path / "plain", {"project_strain": None})
