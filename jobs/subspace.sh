@@ -244,7 +244,7 @@ stability 32 s32-u16-long-b1-e8-s4 32-long-band
 stability 32 s32-u16-xl-b1-e8-s4 32-xl-band
 stability 32 s32-u16-xl 32-xl
 # the band on every key frame (every 2nd for -e2): beside the truth and without it (as 64x64)
-stability 32 s32-u16-xl-b1-e1-s10 32-xl-b1-e1-s10
+stability 32 s32-u16-xl-b1-e1-s4 32-xl-b1-e1-s4
 stability 32 s32-k100-xl-b1-e1-s10 32-k100-xl-b1-e1-s10
 stability 32 s32-k100-xl-b1-e2-s4-t1 32-k100-xl-b1-e2-s4-t1
 derive s32-u16-xl 0.01 8 4 0.01 > /dev/null  # beside the evaluation only: tethers with a
@@ -276,7 +276,6 @@ long 32 s32-u16-long-b1-e8-s4 32-long-band
 long 32 s32-u16-xl-b1-e8-s4 32-xl-band
 long 32 s32-u16-xl 32-xl
 long 32 s32-u16-xl-b1-e1-s10 32-xl-b1-e1-s10
-long 32 s32-u16-xl-b1-e1-s4 32-xl-b1-e1-s4
 long 32 s32-k100-xl-b1-e2-s4-t1 32-k100-xl-b1-e2-s4-t1
 long 64 s64-u16-xl-b1-e8-s4 64-xl-band
 long 64 s64-u16-xl-b1-e8-s4 64-xl-band-scene1 1
