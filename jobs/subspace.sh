@@ -112,13 +112,15 @@ train s32-h64 "$DATA/family-32" "${F32[@]}" \
 train s32-h128 "$DATA/family-32" "${F32[@]}" \
   "${RECIPE[@]}" --hidden 128
 
+pct() {  # pct STRAIN: the name tag of a strain in percent (0.01 -> 1, 0.003 -> 03)
+  "$BIN/python" -c "print(f'{100 * $1:g}'.replace('0.', '0'))"
+}
 derive() {  # derive SOURCE EPS EVERY SWEEPS [TETHER]:
   #   OUT/models/SOURCE-b<eps%>-e<EVERY>-s<SWEEPS>[-t<tether%>]
-  local src=$1 eps=$2 every=$3 sweeps=$4 tether=${5:-} tag extra=()
-  tag=$("$BIN/python" -c "print(f'{100 * $eps:g}'.replace('0.', '0'))")
-  local name="$src-b$tag-e$every-s$sweeps"
+  local src=$1 eps=$2 every=$3 sweeps=$4 tether=${5:-} extra=()
+  local name="$src-b$(pct "$eps")-e$every-s$sweeps"
   if [ -n "$tether" ]; then
-    name+="-t$("$BIN/python" -c "print(f'{100 * $tether:g}'.replace('0.', '0'))")"
+    name+="-t$(pct "$tether")"
     extra=(--project-tether "$tether")
   fi
   [ -f "$OUT/models/$name/model.json" ] && { echo "$OUT/models/$name"; return 0; }

@@ -86,6 +86,7 @@ def _tether(x, pins, free, D, rounds):  # pragma: no cover - compiled
     `pins[k]` onto that sphere, pin by pin, in rounds until no vertex is outside any sphere
     or `rounds` are done (alternating projections onto balls: each round moves less);
     returns the vertex moves made."""
+    wide2 = (1.0 + TOLERANCE * 1e-1) ** 2
     moved = 0
     for _ in range(rounds):
         now = 0
@@ -98,7 +99,7 @@ def _tether(x, pins, free, D, rounds):  # pragma: no cover - compiled
                 dx, dy, dz = x[v, 0] - px, x[v, 1] - py, x[v, 2] - pz
                 l2 = dx * dx + dy * dy + dz * dz
                 r = D[k, v]
-                if l2 > r * r * (1.0 + TOLERANCE * 1e-1) ** 2:
+                if l2 > r * r * wide2:
                     c = r / math.sqrt(l2)
                     x[v, 0] = px + c * dx
                     x[v, 1] = py + c * dy
@@ -135,13 +136,16 @@ class StrainBand:
         wide = eps * (1.0 + TOLERANCE)
         self.lo2, self.hi2 = ((1.0 - wide) * L) ** 2, ((1.0 + wide) * L) ** 2
         self.eps, self.sweeps = float(eps), int(sweeps)
-        #: the tethers' slack (None: no tethers), the pins and each vertex's reach from each
+        #: the tethers' slack (None: no tethers) and, with them, the pins and each vertex's
+        #: reach `(pins, V)` from each (only then: 64 pins x 4,096 vertices on a 64x64 edge)
         self.tether = None if tether is None else float(tether)
-        self.pins = np.nonzero(pinned)[0].astype(np.int64)
-        self.free = ~pinned
-        r, c = np.divmod(np.arange(rows * cols), cols)
-        self.reach = ((1.0 + (self.tether or 0.0)) * float(spacing)
-                      * np.hypot(r[None, :] - r[self.pins, None], c[None, :] - c[self.pins, None]))
+        if self.tether is not None:
+            self.pins = np.nonzero(pinned)[0].astype(np.int64)
+            self.free = ~pinned
+            r, c = cloth.grid_index(rows, cols)
+            self.reach = ((1.0 + self.tether) * float(spacing)
+                          * np.hypot(r[None, :] - r[self.pins, None],
+                                     c[None, :] - c[self.pins, None]))
         #: sweeps made and projections that ended with springs still outside (statistics)
         self.n_calls = self.n_sweeps = self.n_unconverged = self.n_tethered = 0
 

@@ -118,7 +118,7 @@ class BoundScene:
             est.check_projection()
             self.band = StrainBand(scene.rows, scene.cols, scene.spacing, self.pinned,
                                    float(est.project_strain), int(est.project_sweeps),
-                                   getattr(est, "project_tether", None))
+                                   est.project_tether)
             self.project_every = int(est.project_every)
             # encode the positions straight from the whole cloth (zero rows at the pins):
             # z_q = (x - s axis) @ Eq - eq
