@@ -243,7 +243,9 @@ def test_existing_configs_draw_exactly_as_before_the_explicit_material():
 
     before = json.loads((Path(__file__).parent / "data" / "first_scenes.json").read_text())
     for name in ("train", "tiny"):
-        cfg = load_config(JOBS / f"{name}.toml")
+        # train.toml has since turned self-collision on (which only adds the scenes' fields)
+        cfg = load_config(JOBS / f"{name}.toml").replace(
+            collision={"self": False, "thickness": 0.2, "friction": 0.3})
         assert config_sha256(cfg) == before[name]["config_sha256"], name
         now = [json.loads(sample_scene(cfg, cfg.seed, i).to_json())
                for i in range(len(before[name]["scenes"]))]

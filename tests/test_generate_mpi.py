@@ -54,6 +54,36 @@ def test_shards_byte_identical_for_any_rank_count(serial_tiny, tmp_path, n):
     assert "scene/s" in proc.stderr  # rank 0's progress bar
 
 
+def test_self_collision_and_its_rejections_are_the_same_on_any_rank_count(tmp_path):
+    """jobs/contact.toml at 16-20 a side, 1,500 steps: cloths fold onto themselves (contacts),
+    one passes through itself and is rejected; 1 and 2 ranks write the same bytes and the
+    same rejection record."""
+    from swatch.factory.selfcollide import contact_flags
+
+    text = (ROOT / "jobs" / "contact.toml").read_text()
+    for a, b in (("n_scenes = 128", "n_scenes = 8"),
+                 ("scenes_per_shard = 8", "scenes_per_shard = 2"),
+                 ("rows = [16, 48]", "rows = [16, 20]"), ("cols = [16, 48]", "cols = [16, 20]"),
+                 ("n_steps = 2000", "n_steps = 1500")):
+        assert a in text
+        text = text.replace(a, b)
+    cfg = _write(tmp_path / "contact.toml", text + "\n[convergence]\ncheck = false\n")
+    outs = [tmp_path / f"c{n}" for n in (1, 2)]
+    for n, out in zip((0, 2), outs, strict=True):
+        run_swatch(n, "generate", str(cfg), "--out", str(out), "--no-progress", timeout=TIMEOUT)
+    assert (outs[0] / "dataset.json").read_bytes() == (outs[1] / "dataset.json").read_bytes()
+    for name, _ in _hashes(outs[0]):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes()
+    ds = Dataset(outs[0])
+    assert any("passed through itself" in why for why in ds.rejected.values())
+    touching = 0
+    for i in ds.scene_indices:
+        sd = ds.read_scene(i)
+        s = sd.scene
+        touching += any(contact_flags(x, s.rows, s.cols, s.thickness).any() for x in sd.x)
+    assert touching >= 1
+
+
 def test_generated_dataset_reads_back(serial_tiny):
     ds = Dataset(serial_tiny)
     assert len(ds) == 8 and ds.scene_indices == list(range(8))

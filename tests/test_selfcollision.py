@@ -18,13 +18,11 @@ import numpy as np
 import pytest
 
 from swatch.factory import cloth
+from swatch.factory import shards as sh
+from swatch.factory.config import load_config
+from swatch.factory.crossings import LAYERS, count_crossings, count_crossings_hashed, first_crossing
 from swatch.factory.scene import Scene, SceneError
-from swatch.factory.selfcollide import (
-    _self_collide,
-    _vertex_triangle,
-    contact_flags,
-    count_crossings,
-)
+from swatch.factory.selfcollide import _self_collide, _vertex_triangle, contact_flags
 from swatch.factory.solver import simulate, to_soa
 
 R = C = 12
@@ -298,6 +296,85 @@ def test_patch_culling_never_drops_a_contact():
     assert n > 20
     flat = to_soa(cloth.initial_positions(Scene(rows=R, cols=C, perturbation=0.05)), R, C)
     assert active_quads(flat, THK, np.empty((R - 1, C - 1), dtype=bool)) == 0
+
+
+def crumple_scene(**kw) -> Scene:
+    """A 16x16 cloth dropped edge-first onto a small sphere resting on the ground: it lands on
+    its lower edge, and the rest folds and piles onto itself (the crumple)."""
+    rad, bottom = 0.04, -15 * H
+    base = dict(rows=16, cols=16, spacing=H, pin="none", orientation="vertical",
+                perturbation=0.05, sphere=True, sphere_radius=rad,
+                sphere_center=(0.0, 0.0, bottom - 0.01 - rad), ground=True,
+                ground_height=bottom - 0.01 - 2 * rad, friction=0.5, n_steps=3000,
+                save_every=25, self_collision=True, thickness=THK)
+    return Scene(**{**base, **kw})
+
+
+def test_a_cloth_crumpled_on_a_small_sphere_never_passes_through_itself():
+    """Layers never cross (pairs further apart in the rest mesh than the response's excluded
+    1-ring); without self-collision the same drop passes through itself in most frames."""
+    on = simulate(crumple_scene())
+    assert [f for f, x in enumerate(on.x) if count_crossings(x, 16, 16, LAYERS)] == []
+    flags = [contact_flags(x, 16, 16, THK).sum() for x in on.x]
+    assert sum(f > 0 for f in flags) > 10  # it did fold onto itself
+    off = simulate(crumple_scene(self_collision=False))
+    assert sum(count_crossings(x, 16, 16, LAYERS) > 0 for x in off.x) > len(off.x) // 2
+
+
+def test_the_hashed_check_counts_the_brute_force_pairs():
+    """On every frame of a cloth swinging through itself (a thickness too thin to hold it)
+    and of the fold without self-collision: the hashed and exhaustive counts agree at every
+    ring, and `first_crossing` names the first crossing frame."""
+    swing = simulate(Scene(rows=12, cols=12, spacing=H, pin="one_corner", n_steps=1500,
+                           orientation="horizontal", save_every=50, self_collision=True,
+                           thickness=1e-6))
+    scene, x0, v0 = fold_scene(self_collision=False, save_every=10)
+    for tr in (swing, simulate(scene, x0, v0)):
+        rows, cols = tr.scene.rows, tr.scene.cols
+        for ring in (0, 1, 2):
+            n = [count_crossings(x, rows, cols, ring) for x in tr.x]
+            assert n == [count_crossings_hashed(x, rows, cols, ring) for x in tr.x]
+        layers = [count_crossings(x, rows, cols, LAYERS) for x in tr.x]
+        assert any(layers)
+        f = next(i for i, k in enumerate(layers) if k)
+        assert first_crossing(tr.x, rows, cols) == (f, layers[f])
+    assert first_crossing(swing.x[:1], 12, 12) is None
+
+
+def test_generation_refuses_a_scene_that_passed_through_itself(tmp_path):
+    """A self-colliding scene whose layers cross in a saved frame is rejected, named with the
+    frame's step; the scene that holds is written."""
+    cfg = load_config({"name": "x", "n_scenes": 2, "scenes_per_shard": 2,
+                       "collision": {"self": True}, "convergence": {"check": False}})
+    bad = Scene(index=0, rows=12, cols=12, spacing=H, pin="one_corner", n_steps=1500,
+                orientation="horizontal", save_every=50, self_collision=True, thickness=1e-6)
+    good = bad.replace(index=1, thickness=0.2 * H)
+    rec = sh.build_shard(tmp_path, cfg, 0, [bad, good])
+    assert rec["scenes"] == [1]
+    (why,) = rec["rejected"]
+    f, _ = first_crossing(simulate(bad).x, 12, 12)
+    assert why["index"] == 0 and why["step"] == 50 * f
+    assert "passed through itself" in why["reason"]
+
+
+def test_verify_counts_the_frames_a_stored_cloth_passes_through_itself(tmp_path, capsys):
+    """`swatch verify --crossings` on a dataset without self-collision: it names the scene
+    that swings through itself, with its first crossing step, and not the one that does not."""
+    from swatch.cli import verify
+    from swatch.core.atomic import write_json_atomic
+
+    cfg = load_config({"name": "x", "n_scenes": 2, "scenes_per_shard": 2,
+                       "convergence": {"check": False}})
+    swing = Scene(index=0, rows=12, cols=12, spacing=H, pin="one_corner", n_steps=1500,
+                  orientation="horizontal", save_every=50)
+    still = swing.replace(index=1, pin="top_edge", n_steps=200)
+    rec = sh.build_shard(tmp_path, cfg, 0, [swing, still])
+    write_json_atomic(tmp_path / sh.META_NAME, sh.dataset_meta(cfg, [rec]))
+    assert verify.main([str(tmp_path), "--crossings", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    f, _ = first_crossing(simulate(swing).x, 12, 12)
+    assert "scene 0: layers cross in " in out and f"(first at step {50 * f})" in out
+    assert "scene 1:" not in out and "1 of 2 scenes pass through themselves" in out
 
 
 # ---------------------------------------------------------------------------- off = before

@@ -39,6 +39,7 @@ from swatch.core.atomic import (  # noqa: F401 (re-exported)
 )
 from swatch.factory import convergence, design
 from swatch.factory.config import FORMAT_VERSION, DatasetConfig, load_config
+from swatch.factory.crossings import first_crossing
 from swatch.factory.scene import Scene
 from swatch.factory.solver import Physics, SolverError, Trajectory, simulate
 
@@ -187,9 +188,10 @@ def build_shard(out_dir: str | Path, config: DatasetConfig, shard: int, scenes: 
                 times: ShardTimes | None = None, on_scene=None, stop=None) -> dict | None:
     """Simulate `scenes` (in index order) into `shard-<shard>.h5`; return its sidecar record.
 
-    Unstable scenes (`SolverError`) are recorded under `rejected` with the reason and left
-    out of the file. The shard is built in memory, written under a temporary name and renamed
-    when complete, and then its sidecar `shard-<shard>.json` is written (atomically). `stop`
+    Unstable scenes (`SolverError`), and self-colliding scenes that pass through themselves in
+    a saved frame (`crossings.first_crossing`), are recorded under `rejected` with the reason
+    and left out of the file. The shard is built in memory, written under a temporary name and
+    renamed when complete, and then its sidecar `shard-<shard>.json` is written (atomically). `stop`
     (a callable) is asked before each scene: once true, the shard is abandoned (nothing is
     written) and None is returned.
     """
@@ -268,6 +270,12 @@ def _solve(s: Scene, config: DatasetConfig, times: ShardTimes
     try:
         traj = simulate(s)
         gt_max = ground_truth_max_stretch(traj)
+        if s.self_collision:  # a layer the proximity response let through: refused, not saved
+            hit = first_crossing(traj.x, s.rows, s.cols)
+            if hit is not None:
+                raise SolverError(s.index, hit[0] * s.save_every,
+                                  f"passed through itself: {hit[1]} edge-triangle crossings "
+                                  f"in frame {hit[0]}")
     finally:  # a rejected scene's time counts too
         t2 = time.perf_counter()
         times.simulate += t2 - t1
