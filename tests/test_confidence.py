@@ -50,3 +50,28 @@ def test_failures_count_as_worse_than_any_error():
     p = C.paired([None, 0.01], [0.02, 0.02])
     assert p.better[0] == 0.5 and math.isinf(C._ratio(math.inf, 0.02))
     assert C.median_ci([]) is None and C.paired([], []) is None
+
+
+def test_the_scenes_a_draw_needs_give_the_interval_asked_for():
+    """From a pilot of 32 lognormal scenes, `scenes_for` names the draw size for a +-10%
+    (relative) and a fixed half-width; fresh draws of that size have intervals whose
+    half-width is the target at the median over 20 seeded pilots (a ratio in 0.8-1.5) and
+    within 0.4-2.5x of it for 85% of them (a pilot of 32 is itself one draw). A failure in the
+    interval, or a zero target, needs infinitely many scenes."""
+    rng = np.random.default_rng(11)
+    ratios = []
+    for k in range(20):
+        pilot = rng.lognormal(-5.0, 0.8, 32)
+        ci = C.median_ci(pilot.tolist(), n_boot=1500, seed=k)
+        for target, rel in ((0.1, True), (2e-4, False)):
+            n = C.scenes_for(ci, 32, target, rel)
+            assert 2 <= n < 10_000
+            med, lo, hi = C.median_ci(rng.lognormal(-5.0, 0.8, int(n)).tolist(), n_boot=1500,
+                                      seed=k)
+            ratios.append((hi - lo) / 2 / (target * med if rel else target))
+    ratios = np.array(ratios)
+    assert 0.8 <= np.median(ratios) <= 1.5
+    assert np.mean((ratios >= 0.4) & (ratios <= 2.5)) >= 0.85
+    assert math.isinf(C.scenes_for((0.01, 0.005, math.inf), 16, 1e-3))
+    assert math.isinf(C.scenes_for((0.0, 0.0, 0.0), 16, 0.1, relative=True))
+    assert C.scenes_for((0.01, 0.009, 0.011), 16, 1e-3) == 16  # the pilot's own width

@@ -53,6 +53,25 @@ def median_ci(values: Sequence[float | None], level: float = LEVEL, n_boot: int 
     return float(np.median(a)), float(lo), float(hi)
 
 
+def scenes_for(ci: tuple[float, float, float] | None, n: int, half_width: float,
+               relative: bool = False) -> float:
+    """How many scenes a draw needs for the median's interval to be at most +-`half_width`
+    (a fraction of the median when `relative`), from a pilot of `n` scenes and its interval
+    `ci`: the median's spread shrinks as 1 / sqrt(n), so n (w / target)^2 with w the pilot's
+    half-width, rounded up (fewer than n when the pilot is more than enough). Infinite when the interval reaches a failure
+    (more scenes of a method that fails do not narrow it) or the median is 0 and relative."""
+    if ci is None or n < 2:
+        return math.inf
+    med, lo, hi = ci
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return math.inf
+    target = half_width * med if relative else half_width
+    if not target > 0:
+        return math.inf
+    w = (hi - lo) / 2
+    return float(max(math.ceil(n * (w / target) ** 2), 2))
+
+
 def share_ci(flags: Sequence[bool], level: float = LEVEL, n_boot: int = N_BOOT,
              seed: int = SEED) -> tuple[float, float, float] | None:
     """(share, low, high) of True over scenes, percentile-bootstrap interval."""

@@ -26,6 +26,10 @@ def _x(v: float) -> str:
     return f"{v:.3g}"
 
 
+def _count(k: float) -> str:
+    return "-" if math.isinf(k) else f"{int(k):,}"
+
+
 def per_scene(ev: Evaluation, method: str, tag: str, at: int, output: bool
               ) -> dict[tuple[str, int], tuple[float, float | None]]:
     """scene key -> (error at `at`, inf for a failure; cost) for the scenes the method ran to
@@ -74,9 +78,13 @@ def interval_lines(ev: Evaluation, tag: str, at: int, output: bool) -> list[str]
     baseline, scene by scene."""
     lines = [f"Medians over the scenes of `{tag}` with 95% bootstrap intervals "
              f"({confidence.N_BOOT} resamples over scenes; a failure counts as an error above "
-             "every other):", "",
-             f"| method | scenes | rel_rmse @{at} median [95%] | speedup median [95%] |",
-             "|---|---|---|---|"]
+             "every other), and how many scenes a draw would need for the error median's "
+             "interval to be at most +-0.1 points of rel_rmse, or +-10% of the median (this "
+             "draw's half-width scaled as 1 / sqrt(scenes); - where the interval reaches a "
+             "failure):", "",
+             f"| method | scenes | rel_rmse @{at} median [95%] | speedup median [95%] | "
+             "scenes for +-0.1 pt | for +-10% |",
+             "|---|---|---|---|---|---|"]
     for n in ev.method_names:
         ps = per_scene(ev, n, tag, at, output)
         if not ps:
@@ -87,8 +95,10 @@ def interval_lines(ev: Evaluation, tag: str, at: int, output: bool) -> list[str]
         s = confidence.median_ci([v for v in sp if v is not None]) if any(
             v is not None for v in sp) else None
         sp_txt = f"{_x(s[0])}x [{_x(s[1])} - {_x(s[2])}]" if s else "-"
+        need = [confidence.scenes_for(e, len(ps), w, rel) for w, rel in ((1e-3, False),
+                                                                          (0.1, True))]
         lines.append(f"| `{n}` | {len(ps)} | {_pct(e[0])} [{_pct(e[1])} - {_pct(e[2])}] | "
-                     f"{sp_txt} |")
+                     f"{sp_txt} | " + " | ".join(_count(k) for k in need) + " |")
     learned = [n for n in ev.method_names if ev.methods[n]["kind"] != "physics"]
     rows = []
     for m in learned:
