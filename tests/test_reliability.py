@@ -95,6 +95,23 @@ def test_the_estimate_is_printed_and_max_scene_memory_sets_the_limit(tmp_path):
     assert proc.returncode == 2 and "expected a size" in proc.stderr
 
 
+def test_the_time_estimate_counts_self_collision_at_its_measured_cost():
+    """The same drawn scenes with self-collision on: the same vertex-substeps, the time
+    estimate `SELF_COLLISION_COST` times, and the line says so."""
+    from swatch.factory import resources
+    from swatch.factory.config import load_config
+    from swatch.factory.generate import sample_all
+
+    off = load_config(TINY)
+    on = off.replace(collision={"self": True})
+    p_off, p_on = resources.plan(off, sample_all(off)), resources.plan(on, sample_all(on))
+    assert p_on.vertex_substeps == p_off.vertex_substeps and p_on.self_colliding == off.n_scenes
+    assert p_on.seconds_one_rank == pytest.approx(resources.SELF_COLLISION_COST
+                                                  * p_off.seconds_one_rank, rel=1e-6)
+    assert "self-collision counted 3x" in p_on.describe("gzip", 2)
+    assert "self-collision" not in p_off.describe("gzip", 2)
+
+
 def test_the_memory_estimate_bounds_a_scenes_measured_peak(tmp_path):
     """Peak RSS growth of `build_shard` on one scene (measured in a fresh process after a
     warm-up, the peak reset through /proc/self/clear_refs) stays within

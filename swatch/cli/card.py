@@ -111,7 +111,8 @@ def index(datasets: list[Entry], others: list[tuple[Path, str]]) -> str:
               "from what `swatch card` makes now, or a card has no config.",
               "- Disk sizes are `swatch generate`'s estimate (raw float32 `x`, `v`, `a_pre` of "
               "every saved frame of every drawn scene times the filter's measured ratio); the "
-              "work is vertex-substeps at the planning rate of 5e6 per second per rank."]
+              "work is vertex-substeps at the planning rate of 5e6 per second per rank, a "
+              "self-colliding scene's counted 3x (measured 2-5x)."]
     return "\n".join(lines) + "\n"
 
 

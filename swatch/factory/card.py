@@ -479,7 +479,9 @@ def size_section(cfg: DatasetConfig, scenes: list[Scene]) -> list[str]:
             f"- work: {p.vertex_substeps:.3g} vertex-substeps ({solves}x each scene's solve"
             f"{'' if solves == 1 else ': the truth and its check at twice the substeps'}), "
             f"about {wall(secs)} on 2 ranks at "
-            f"the planning rate of {resources.VERTEX_SUBSTEPS_PER_SECOND:.0e} per second each",
+            f"the planning rate of {resources.VERTEX_SUBSTEPS_PER_SECOND:.0e} per second each"
+            + (f" (self-collision counted {resources.SELF_COLLISION_COST:g}x)"
+               if p.self_colliding else ""),
             f"- largest scene: {human_bytes(p.largest_memory)} of working memory", ""]
 
 

@@ -13,7 +13,8 @@ Disk and work, from every sampled scene: raw float32 bytes of the three arrays t
 filter's measured ratio (shuffle + gzip level 1 stores about 81% of the raw bytes of train.toml
 scenes, lzf 86%, none 100%), and vertex-substeps `rows * cols * n_steps * substeps`, the
 solver's unit of work (4-6e6 per second per rank measured here on train.toml and tiny.toml),
-counted once more per solve the truth-convergence check adds (`solves_per_scene`).
+counted once more per solve the truth-convergence check adds (`solves_per_scene`); the time
+estimate counts a self-colliding scene's work `SELF_COLLISION_COST` times.
 """
 
 from __future__ import annotations
@@ -38,6 +39,10 @@ BYTES_PER_SCENE = 64 << 10
 FILTER_RATIO = {"gzip": 0.81, "lzf": 0.86, "none": 1.0}
 #: planning figure for the time estimate: vertex-substeps per second per rank (measured 4-6e6)
 VERTEX_SUBSTEPS_PER_SECOND = 5e6
+#: a self-colliding scene's cost per vertex-substep over a collision-free one's, for the time
+#: estimate: measured 2.0x (a hanging cloth: the broad phase) to 5.3x (a cloth folding onto
+#: itself) by `swatch bench solver`, 2.7x and 3.5x for whole heldout.toml / train.toml sets
+SELF_COLLISION_COST = 3.0
 #: bytes each scene costs rank 0 and the records (sidecars, dataset.json) whatever its size
 RECORD_BYTES = 2048
 #: the keys that set a scene's size, named by every refusal
@@ -113,12 +118,14 @@ class DatasetPlan:
     disk_bytes: int
     vertex_substeps: int
     largest_memory: int
-    #: per shard: vertex-substeps (the handout order's cost)
+    #: per shard: vertex-substeps, self-colliding scenes' weighted (the handout order's cost)
     shard_cost: tuple[int, ...]
+    #: scenes with self-collision (their work counts `SELF_COLLISION_COST` times)
+    self_colliding: int = 0
 
     @property
     def seconds_one_rank(self) -> float:
-        return self.vertex_substeps / VERTEX_SUBSTEPS_PER_SECOND
+        return sum(self.shard_cost) / VERTEX_SUBSTEPS_PER_SECOND
 
     def describe(self, compression: str, ranks: int) -> str:
         """The line rank 0 prints before generating."""
@@ -126,7 +133,9 @@ class DatasetPlan:
         return (f"estimate: {self.n_scenes} scenes, about {human_bytes(self.disk_bytes)} on "
                 f"disk ({compression}; {human_bytes(self.raw_bytes)} raw), "
                 f"{self.vertex_substeps:.3g} vertex-substeps ({_duration(t)} on "
-                f"{ranks} rank(s) at {VERTEX_SUBSTEPS_PER_SECOND:.0e}/s each), largest scene "
+                f"{ranks} rank(s) at {VERTEX_SUBSTEPS_PER_SECOND:.0e}/s each"
+                + (f", self-collision counted {SELF_COLLISION_COST:g}x" if self.self_colliding
+                   else "") + "), largest scene "
                 f"{human_bytes(self.largest_memory)} of working memory")
 
 
@@ -158,7 +167,7 @@ def plan(cfg: DatasetConfig, scenes) -> DatasetPlan:
     """Estimates over the dataset's sampled `scenes` (a list in index order)."""
     ratio = FILTER_RATIO.get(cfg.compression, 1.0)
     solves = solves_per_scene(cfg)
-    raw = disk = work = largest = 0
+    raw = disk = work = largest = selfc = 0
     cost = [0] * cfg.n_shards
     for s in scenes:
         r = scene_raw_bytes(s.rows, s.cols, s.n_frames)
@@ -166,7 +175,8 @@ def plan(cfg: DatasetConfig, scenes) -> DatasetPlan:
         disk += int(ratio * 36 * s.n_frames * s.n_vertices) + 13 * s.n_vertices + 8192
         w = s.rows * s.cols * s.n_steps * s.substeps * solves
         work += w
-        cost[cfg.shard_of(s.index)] += w
+        cost[cfg.shard_of(s.index)] += int(w * SELF_COLLISION_COST) if s.self_collision else w
+        selfc += bool(s.self_collision)
         largest = max(largest, scene_memory(s.rows, s.cols, s.n_frames,
                                             min(cfg.scenes_per_shard, cfg.n_scenes)))
-    return DatasetPlan(len(scenes), raw, disk, work, largest, tuple(cost))
+    return DatasetPlan(len(scenes), raw, disk, work, largest, tuple(cost), selfc)

@@ -58,8 +58,9 @@ def scenes_for(ci: tuple[float, float, float] | None, n: int, half_width: float,
     """How many scenes a draw needs for the median's interval to be at most +-`half_width`
     (a fraction of the median when `relative`), from a pilot of `n` scenes and its interval
     `ci`: the median's spread shrinks as 1 / sqrt(n), so n (w / target)^2 with w the pilot's
-    half-width, rounded up (fewer than n when the pilot is more than enough). Infinite when the interval reaches a failure
-    (more scenes of a method that fails do not narrow it) or the median is 0 and relative."""
+    half-width, rounded up (fewer than n when the pilot is more than enough). Infinite when
+    the interval reaches a failure (more scenes of a method that fails do not narrow it) or
+    the median is 0 and relative."""
     if ci is None or n < 2:
         return math.inf
     med, lo, hi = ci
