@@ -387,7 +387,10 @@ def error_vs_step(ev: Evaluation, path: Path) -> dict:
             ax.axhline(RMSE_LIMIT, color="red", lw=0.8, ls="--")
             if ev.settings.get("long"):
                 ax.axvline(ev.settings["steps"], color="grey", lw=0.7, ls=":")
-                ax.text(ev.settings["steps"] * 1.15, 0.03, "long runs:\nfewer scenes",
+                few = ev.settings.get("long_scenes")  # None: every scene ran long
+                label = ("long runs:\nfewer scenes" if few and few < len(ev.scenes_of(tag))
+                         else "long runs")
+                ax.text(ev.settings["steps"] * 1.15, 0.03, label,
                         fontsize=7, color="grey", transform=ax.get_xaxis_transform())
             ax.set_xscale("log")
             ax.set_yscale("log")
