@@ -437,7 +437,10 @@ print("OK")
 
 def test_rollout_cost_never_includes_numba_compilation(tmp_path):
     """The warm-up compiles every kernel the timed loop uses, including the layouts of the
-    solver's stepped states: checked in a fresh process, where nothing is compiled yet."""
+    solver's stepped states: checked in a fresh process, where no dispatcher has a signature
+    yet. Numba's on-disk cache is shared with the other tests: a specialization loaded from it
+    adds a signature exactly as one compiled does, so the check is the same and the run does
+    not recompile the whole solver."""
     import subprocess
     import sys
 
@@ -456,7 +459,5 @@ def test_rollout_cost_never_includes_numba_compilation(tmp_path):
     script.write_text(_NO_JIT_IN_LOOP)
     proc = subprocess.run([sys.executable, str(script), str(ds.path), "physics",
                            str(tmp_path / "lin"), str(tmp_path / "spring")],
-                          capture_output=True, text=True, timeout=300,
-                          env={**__import__("os").environ,
-                               "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")})
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-3000:]
