@@ -113,6 +113,36 @@ def test_a_unit_of_one_is_exactly_the_high_end():
         assert r.draw(np.nextafter(1.0, 0.0)) <= r.hi
 
 
+def test_corners_every_visits_each_corner_in_turn_and_leaves_the_rest_random(heldout):
+    """Every 4th scene of a random set on a corner of (density, damping), the four corners in
+    turn; every other scene, and every other slot of a corner scene, is the random draw."""
+    cfg = heldout.replace(design={"kind": "random", "params": ["density", "damping"],
+                                  "corners_every": 4})
+    assert load_config(cfg.to_dict()) == cfg and config_sha256(cfg) != config_sha256(heldout)
+    rand, got = sample_all(heldout), sample_all(cfg)
+    m = cfg.material
+    ends = list(itertools.product((m.density.lo, m.density.hi), (m.damping.lo, m.damping.hi)))
+    for i, (a, b) in enumerate(zip(rand, got, strict=True)):
+        if i % 4:
+            assert a == b
+            assert design.point(cfg, cfg.seed, i) == {"index": i}
+            continue
+        dens, damp = ends[(i // 4) % 4]
+        assert (b.mass, b.damping) == (dens * b.spacing * b.spacing, damp)
+        assert b.replace(mass=a.mass, damping=a.damping, k_struct=a.k_struct,
+                         k_shear=a.k_shear, k_bend=a.k_bend, spring_damping=a.spring_damping,
+                         substeps=a.substeps) == a
+    rec = design.record(cfg)
+    assert rec["corners_every"] == 4 and len(rec["points"]) == cfg.n_scenes
+    assert rec["points"][8] == {"index": 8, "u": {"density": 1.0, "damping": 0.0}}
+    # lhs keeps its strata on the other scenes
+    lhs = heldout.replace(design={"kind": "lhs", "params": ["density", "damping"]})
+    mix = lhs.replace(design={"kind": "lhs", "params": ["density", "damping"],
+                              "corners_every": 4})
+    assert [s for i, s in enumerate(sample_all(mix)) if i % 4] == \
+           [s for i, s in enumerate(sample_all(lhs)) if i % 4]
+
+
 # ---------------------------------------------------------------------------- lhs
 def _stratum(r: Range, v: float, n: int) -> int:
     return int(np.floor((v - r.lo) / (r.hi - r.lo) * n))
@@ -213,6 +243,12 @@ def test_design_round_trips_and_changes_the_hash(heldout):
      "13 ranges give 8192 corners, more than 4096"),
     ({"design": {"midpoints": True}}, "design.midpoints", "only with kind = \"corners\""),
     ({"design": {"params": ["density"]}}, "design.params", "only with kind = \"lhs\""),
+    ({"design": {"corners_every": 8}}, "design.corners_every", "needs the ranges"),
+    ({"design": {"corners_every": 1, "params": ["density"]}}, "design.corners_every",
+     "use kind = \"corners\""),
+    ({"design": {"kind": "corners", "params": ["density"], "corners_every": 4},
+      "n_scenes": 2}, "design.corners_every", "only with kind = \"random\" or \"lhs\""),
+    ({"design": {"corners_every": 4, "params": ["pin"]}}, "design.params", "categorical"),
 ])
 def test_design_errors_are_one_line_naming_the_key(heldout, bad, key, words):
     d = heldout.to_dict()

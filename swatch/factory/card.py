@@ -98,6 +98,8 @@ KEYS: dict[str, tuple[str, str]] = {
                     "corners (docs/data.md, Sampling designs)"),
     "design.params": ("slots", "the parameters the design places (lhs: all drawn if empty)"),
     "design.midpoints": ("", "corners: the edge midpoints too"),
+    "design.corners_every": ("scenes", "random or lhs: every k-th scene on a corner of the "
+                             "named ranges, the corners in turn (0: off)"),
 }
 
 #: a comment line (or its tail) that is a shell command, not prose

@@ -293,13 +293,17 @@ class ConvergenceConfig:
 class DesignConfig:
     """How the scenes cover the box of the ranges (`swatch.factory.design`): `random` draws
     each scene on its own (as always); `lhs` stratifies every parameter over the n scenes;
-    `corners` takes the box's corners (and edge midpoints) of the named ranges."""
+    `corners` takes the box's corners (and edge midpoints) of the named ranges; with
+    `corners_every`, a random or lhs set puts every k-th scene on a corner."""
 
     kind: str = _f("random", "name", names=design_.KINDS)
     #: slot names (`design.SLOTS`); lhs: empty means every slot the config draws
     params: tuple[str, ...] = _f((), "names", names=design_.SLOTS)
     #: corners: the edge midpoints too
     midpoints: bool = _f(False, "bool")
+    #: random or lhs: every k-th scene (index % k == 0) on a corner of the named ranges instead,
+    #: the corners in turn (0: off), so a training set sees the box's corners
+    corners_every: int = _f(0, "int", 0, 10**9)
 
 
 SECTIONS: dict[str, type] = {
@@ -311,7 +315,7 @@ SECTIONS: dict[str, type] = {
 #: defaults, so every earlier config hashes (and its shards embed) exactly what it did
 LATE_KEYS = (("time", "substeps"), ("convergence", "check"), ("convergence", "target"),
              ("convergence", "max_doublings"), ("design", "kind"), ("design", "params"),
-             ("design", "midpoints"))
+             ("design", "midpoints"), ("design", "corners_every"))
 #: sections left out of `DatasetConfig.to_dict` when at their defaults (added later, so the
 #: configs written before them keep their text and hash)
 OPTIONAL_SECTIONS = ("collision",)

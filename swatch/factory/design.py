@@ -11,6 +11,11 @@ replaces some of those uniforms before the sampler maps them through the config'
   by (seed, slot), so every parameter has exactly one scene in each of its n strata.
 - `corners`: the 2^d corners of the box of d named ranges (u = 0 and 1: the range's ends),
   optionally followed by its d 2^(d-1) edge midpoints (one coordinate at u = 0.5).
+- `corners_every = k` with `random` or `lhs`: every k-th scene (index % k == 0) is put on a
+  corner of the named ranges instead, the 2^d corners in turn, its other slots as drawn: a
+  training set that visits the box's corners (a random draw of 1,200 scenes puts on average
+  0.4 scenes in a given corner's region of five parameters, each in the fifth of its range
+  nearest the corner).
 
 A design is a pure function of (config, seed, n_scenes): never of the ranks, their count or
 the order of work. Slots outside the design keep their per-scene uniforms. The config (and
@@ -93,11 +98,22 @@ def drawn(config: DatasetConfig) -> tuple[str, ...]:
 
 
 def params(config: DatasetConfig) -> tuple[str, ...]:
-    """The design's parameters (empty for `random`)."""
+    """The design's parameters (empty for `random` without `corners_every`)."""
     d = config.design
     if d.kind == "random":
-        return ()
+        return d.params if d.corners_every else ()
     return d.params or drawn(config)
+
+
+def corner_of(config: DatasetConfig, index: int) -> int | None:
+    """Which corner (in `itertools.product` order over `design.params`) scene `index` of a
+    random or lhs set with `corners_every = k` sits on: every k-th scene, the corners in
+    turn; None for the other scenes and for every other design."""
+    d = config.design
+    k = d.corners_every
+    if not k or d.kind == "corners" or index % k:
+        return None
+    return (index // k) % (2 ** len(d.params))
 
 
 def size(d: int, midpoints: bool) -> int:
@@ -136,8 +152,25 @@ def problem(config: DatasetConfig) -> str | None:
     d = config.design
     if d.kind != "corners" and d.midpoints:
         return "design.midpoints: only with kind = \"corners\""
+    if d.corners_every:
+        if d.kind == "corners":
+            return "design.corners_every: only with kind = \"random\" or \"lhs\""
+        if not d.params:
+            return ("design.corners_every: needs the ranges whose corners to visit "
+                    "(design.params, e.g. [\"density\", \"damping\"])")
+        if d.corners_every < 2:
+            return ("design.corners_every: 1 would put every scene on a corner; use "
+                    "kind = \"corners\"")
+        for slot in d.params:
+            if (msg := _slot_problem(config, slot, True)) is not None:
+                return msg
+        if 2 ** len(d.params) > MAX_POINTS:
+            return (f"design.params: {len(d.params)} ranges give {2 ** len(d.params)} "
+                    f"corners, more than {MAX_POINTS}: name fewer")
     if d.kind == "random":
-        return "design.params: only with kind = \"lhs\" or \"corners\"" if d.params else None
+        if d.params and not d.corners_every:
+            return "design.params: only with kind = \"lhs\" or \"corners\" (or corners_every)"
+        return None
     dup = [p for i, p in enumerate(d.params) if p in d.params[:i]]
     if dup:
         return f"design.params: {dup[0]!r} named twice"
@@ -215,7 +248,13 @@ def place(config: DatasetConfig, seed: int, index: int, u: np.ndarray) -> None:
     if not names:
         return
     _check_index(config, index)
-    row = unit_points(config, seed)[index]
+    c = corner_of(config, index)
+    if c is not None:
+        row = _corner_points(len(names), False)[c]
+    elif config.design.kind == "random":
+        return
+    else:
+        row = unit_points(config, seed)[index]
     for k, slot in enumerate(names):
         u[SLOT[slot]] = row[k]
 
@@ -225,9 +264,13 @@ def point(config: DatasetConfig, seed: int, index: int) -> dict:
     low end, 1: its high end, 0.5: an edge midpoint) or its stratum (0..n-1) per parameter."""
     _check_index(config, index)
     names = params(config)
-    if config.design.kind == "corners":
-        row = unit_points(config, seed)[index]
+    c = corner_of(config, index)
+    if config.design.kind == "corners" or c is not None:
+        row = (unit_points(config, seed)[index] if c is None
+               else _corner_points(len(names), False)[c])
         return {"index": index, "u": {p: float(row[k]) for k, p in enumerate(names)}}
+    if config.design.kind == "random":
+        return {"index": index}
     row = _lhs(seed, config.n_scenes, names)[0][index]
     return {"index": index, "stratum": {p: int(row[k]) for k, p in enumerate(names)}}
 
@@ -235,8 +278,10 @@ def point(config: DatasetConfig, seed: int, index: int) -> dict:
 def record(config: DatasetConfig) -> dict | None:
     """dataset.json's `design` (None for random: such a dataset.json is as it always was)."""
     d = config.design
-    if d.kind == "random":
+    if d.kind == "random" and not d.corners_every:
         return None
-    return {"kind": d.kind, "params": list(params(config)), "midpoints": d.midpoints,
-            "n": config.n_scenes,
-            "points": [point(config, config.seed, i) for i in range(config.n_scenes)]}
+    out = {"kind": d.kind, "params": list(params(config)), "midpoints": d.midpoints,
+           "n": config.n_scenes}
+    if d.corners_every:
+        out["corners_every"] = d.corners_every
+    return out | {"points": [point(config, config.seed, i) for i in range(config.n_scenes)]}
