@@ -292,17 +292,14 @@ class ConvergenceConfig:
 @dataclass(frozen=True)
 class DesignConfig:
     """How the scenes cover the box of the ranges (`swatch.factory.design`): `random` draws
-    each scene on its own (as always); `lhs` stratifies every parameter over the n scenes;
-    `corners` takes the box's corners (and edge midpoints) of the named ranges; with
-    `corners_every`, a random or lhs set puts every k-th scene on a corner."""
+    each scene on its own; `lhs` stratifies every parameter over the n scenes; `corners`
+    takes the box's corners (and edge midpoints); `corners_every` mixes corners in."""
 
     kind: str = _f("random", "name", names=design_.KINDS)
     #: slot names (`design.SLOTS`); lhs: empty means every slot the config draws
     params: tuple[str, ...] = _f((), "names", names=design_.SLOTS)
-    #: corners: the edge midpoints too
-    midpoints: bool = _f(False, "bool")
-    #: random or lhs: every k-th scene (index % k == 0) on a corner of the named ranges instead,
-    #: the corners in turn (0: off), so a training set sees the box's corners
+    midpoints: bool = _f(False, "bool")  #: corners: the edge midpoints too
+    #: random or lhs: every k-th scene on a corner of the named ranges, in turn (0: off)
     corners_every: int = _f(0, "int", 0, 10**9)
 
 
