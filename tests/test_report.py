@@ -207,14 +207,23 @@ def test_report_on_a_constructed_evaluation(ev, tmp_path):
 
 def test_a_report_carries_the_weights_of_the_models_on_its_front(ev, tmp_path):
     """fast-mlp is on the front: its directory is copied whole; a big one is only listed."""
-    model = tmp_path / "fast-mlp"
-    model.mkdir()
-    (model / "model.json").write_text('{"kind": "mlp"}')
+    out = tmp_path / "run"
+    model = out / "models" / "fast-mlp"
+    model.mkdir(parents=True)
+    (model / "model.json").write_text(json.dumps(
+        {"kind": "mlp", "dataset": str(out / "data" / "train"),
+         "source": {"path": str(out / "data" / "train")}, "other": "/elsewhere/x"}))
     (model / "weights.pt").write_bytes(b"w" * 1000)
+    (model / ".stage.json").write_text(json.dumps({"argv": [str(out)]}))
     ev.methods["fast-mlp"]["spec"] = str(model)
     report.write_report(ev, tmp_path / "r", [Tolerance(0.05, 1000)], draw=False)
     copied = tmp_path / "r" / "models" / "fast-mlp"
     assert (copied / "weights.pt").read_bytes() == b"w" * 1000
+    # portable: no run bookkeeping, paths under the run's OUT relative to it
+    assert not (copied / ".stage.json").exists()
+    assert json.loads((copied / "model.json").read_text()) == {
+        "kind": "mlp", "dataset": "data/train", "source": {"path": "data/train"},
+        "other": "/elsewhere/x"}
     assert "[`models/fast-mlp/`](models/fast-mlp/model.json)" in (
         tmp_path / "r" / "README.md").read_text()
     from swatch.rollout import report_weights
