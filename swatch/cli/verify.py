@@ -18,21 +18,21 @@ from __future__ import annotations
 import argparse
 import sys
 
+import numpy as np
+
 from swatch.core.mpi import abort_on_error, collective_error, collective_exit, dynamic_items, world
 from swatch.core.progress import SharedProgress
-from swatch.factory.crossings import LAYERS, count_crossings_hashed
+from swatch.factory.crossings import frame_crossings
 from swatch.factory.shards import Dataset, DatasetError, verify_shard
 
 
 def scene_crossings(sd) -> dict:
     """Frames of one stored scene where layers cross and where only creases do."""
-    rows, cols = sd.scene.rows, sd.scene.cols
-    layers = [count_crossings_hashed(x, rows, cols, LAYERS) for x in sd.x]
-    any_ = [count_crossings_hashed(x, rows, cols, 0) for x in sd.x]
-    first = next((f for f, n in enumerate(layers) if n), None)
-    return {"index": sd.index, "frames": len(layers), "self_collision": sd.scene.self_collision,
-            "layer_frames": sum(n > 0 for n in layers),
-            "crease_frames": sum(a > 0 and n == 0 for a, n in zip(any_, layers, strict=True)),
+    n = frame_crossings(sd.x, sd.scene.rows, sd.scene.cols)
+    any_, layers = n[:, 0] > 0, n[:, 1] > 0
+    first = int(np.argmax(layers)) if layers.any() else None
+    return {"index": sd.index, "frames": len(n), "self_collision": sd.scene.self_collision,
+            "layer_frames": int(layers.sum()), "crease_frames": int((any_ & ~layers).sum()),
             "first_layer_step": None if first is None else first * sd.scene.save_every}
 
 

@@ -109,7 +109,8 @@ def _count_crossings_hashed(P, E, T, cols, ring):
     """The pairs `_count_crossings` finds, by a spatial hash of the triangles' boxes: every
     triangle is listed in each bucket its box touches, every edge tests the triangles of the
     buckets its box touches, once each (a stamp per triangle). Buckets may mix cells (a hash):
-    that adds candidates, never loses one."""
+    that adds candidates, never loses one. Returns (crossing pairs without a shared vertex,
+    those of them `_skip` at `ring` keeps): both kinds of a frame in one pass."""
     big = 0.0
     for e in range(E.shape[0]):
         d2 = 0.0
@@ -117,7 +118,7 @@ def _count_crossings_hashed(P, E, T, cols, ring):
             d2 += (P[E[e, 0], d] - P[E[e, 1], d]) ** 2
         big = max(big, math.sqrt(d2))
     if not big > 0.0:
-        return 0
+        return 0, 0
     inv_s = 1.0 / big
     m = 1
     while m < 4 * T.shape[0]:
@@ -144,7 +145,7 @@ def _count_crossings_hashed(P, E, T, cols, ring):
                     entries[fill[k]] = t
                     fill[k] += 1
     stamp = np.full(T.shape[0], -1, np.int64)
-    n = 0
+    n_all = n = 0
     for e in range(E.shape[0]):
         i, j = E[e, 0], E[e, 1]
         _cells(P, E[e], inv_s, lo, hi)
@@ -158,10 +159,11 @@ def _count_crossings_hashed(P, E, T, cols, ring):
                             continue
                         stamp[t] = e
                         a, b, c = T[t, 0], T[t, 1], T[t, 2]
-                        if (not _skip(i, j, a, b, c, cols, ring)
+                        if (not _skip(i, j, a, b, c, cols, 0)
                                 and _segment_crosses(P, i, j, a, b, c)):
-                            n += 1
-    return n
+                            n_all += 1
+                            n += not _skip(i, j, a, b, c, cols, ring)
+    return n_all, n
 
 
 def mesh_edges(rows: int, cols: int) -> np.ndarray:
@@ -192,17 +194,28 @@ def count_crossings(x: np.ndarray, rows: int, cols: int, ring: int = 0) -> int:
 
 def count_crossings_hashed(x: np.ndarray, rows: int, cols: int, ring: int = 0) -> int:
     """`count_crossings` through a spatial hash: the same count, about linear in the size."""
-    return int(_count_crossings_hashed(_points(x), mesh_edges(rows, cols),
-                                       triangles(rows, cols), cols, ring))
+    return int(frame_crossings(np.asarray(x)[None], rows, cols, ring)[0, 1])
+
+
+def frame_crossings(frames: np.ndarray, rows: int, cols: int, ring: int = LAYERS,
+                    stop_at_first: bool = False) -> np.ndarray:
+    """Per frame of `(F, V, 3)` frames, `(F, 2)`: the crossing pairs without a shared vertex
+    (creases included) and those further than `ring` apart in the rest mesh (by default one
+    layer through another), one hashed pass a frame; with `stop_at_first`, the frames after
+    the first with a count at `ring` are left 0."""
+    E, T = mesh_edges(rows, cols), triangles(rows, cols)
+    out = np.zeros((frames.shape[0], 2), dtype=np.int64)
+    for f in range(frames.shape[0]):
+        out[f] = _count_crossings_hashed(_points(frames[f]), E, T, cols, ring)
+        if stop_at_first and out[f, 1]:
+            break
+    return out
 
 
 def first_crossing(frames: np.ndarray, rows: int, cols: int, ring: int = LAYERS
                    ) -> tuple[int, int] | None:
     """(frame, crossing pairs) of the first of `(F, V, 3)` frames where the cloth passes
     through itself (by default one layer through another: `ring = LAYERS`), or None."""
-    E, T = mesh_edges(rows, cols), triangles(rows, cols)
-    for f in range(frames.shape[0]):
-        n = int(_count_crossings_hashed(_points(frames[f]), E, T, cols, ring))
-        if n:
-            return f, n
-    return None
+    n = frame_crossings(frames, rows, cols, ring, stop_at_first=True)[:, 1]
+    hit = np.flatnonzero(n)
+    return (int(hit[0]), int(n[hit[0]])) if hit.size else None
