@@ -453,3 +453,68 @@ def test_evaluate_runs_it_on_its_family_and_refuses_another_before_any_work(trai
     assert code != 0
     assert f"method {trained.path.name} does not serve scene 0" in err and "rows" in err
     assert not (tmp_path / "ev2" / "evaluation.json").exists()
+
+
+# ------------------------------------------------------------------ the stability loss
+def test_strain_penalty_is_zero_at_rest_and_one_at_twice_the_margin():
+    """The stability loss on decoded positions: every free structural and shear spring
+    (the strain band's springs between two free vertices), zero on the rest grid, exactly 1
+    when the cloth is scaled by 1 + 2 m (every spring at twice the margin)."""
+    import torch
+
+    from swatch.factory import cloth
+    from swatch.models.subspace.fit import free_springs, strain_penalty
+    from swatch.models.subspace.strain_band import StrainBand
+
+    family = {"rows": 6, "cols": 5, "spacing": 0.03, "pin": "two_corners"}
+    I, J, rest = free_springs(family)
+    pinned = cloth.pin_layout(6, 5, "two_corners")
+    band = StrainBand(6, 5, 0.03, pinned, eps=0.01)
+    both_free = ~pinned[band.I] & ~pinned[band.J]
+    assert len(I) == int(both_free.sum()) and len(I) > 0
+    np.testing.assert_allclose(np.sort(rest), np.sort(
+        0.5 * (band.lo + band.hi)[both_free]), rtol=1e-12)
+    grid = np.stack(np.meshgrid(np.arange(6), np.arange(5), indexing="ij"), -1).reshape(-1, 2)
+    x = np.zeros((30, 3))
+    x[:, 0], x[:, 2] = 0.03 * grid[:, 1], -0.03 * grid[:, 0]
+    free = x[~pinned].reshape(1, -1)
+    args = (torch.from_numpy(I), torch.from_numpy(J), torch.from_numpy(rest))
+    assert float(strain_penalty(torch.from_numpy(free), *args, 0.01)[0]) < 1e-20
+    p = strain_penalty(torch.from_numpy(1.02 * free), *args, 0.01)
+    assert float(p[0]) == pytest.approx(1.0, rel=1e-9)
+
+
+def test_the_stability_loss_records_its_pull_on_the_true_states(fam, tmp_path):
+    """Trained with the stability loss, model.json says how much the loss pulls on the
+    truth: the same mean penalty as numpy computes from the dataset's saved frames (every
+    10th, free vertices in the pin frame through the model's own basis); without it nothing
+    is recorded and the model trains as before; a margin outside (0, 1) is refused."""
+    from swatch.factory.shards import Dataset
+    from swatch.models.subspace.fit import free_springs
+    from swatch.models.subspace.train import train_subspace
+    from swatch.models.subspace.trajectories import read_trajectories
+
+    params = {**SMALL, "strain_weight": 10.0, "strain_margin": 0.002}
+    res = train_subspace(fam.path, tmp_path / "w", params, train_scenes=[0, 1, 2, 3],
+                         val_scenes=[6], log=lambda *a: None, kind=registry.get("subspace"))
+    rec = res.meta["training"]["stability"]["strain_loss"]
+    est = res.estimator
+    I, J, rest = free_springs(est.family_)
+    pens = []
+    for fs in read_trajectories(Dataset(fam.path), [0, 1, 2, 3], est.constants_):
+        q = est.basis_.transform(fs.x[::10])  # the truncated state, as the loss sees it
+        v = (est.basis_.mean_ + q @ est.basis_.components_).reshape(len(q), -1, 3)
+        strain = np.linalg.norm(v[:, J] - v[:, I], axis=-1) / rest - 1.0
+        pens.append(((np.maximum(np.abs(strain) - 0.002, 0) / 0.002) ** 2).mean(1))
+    pens = np.concatenate(pens)
+    assert rec["states"] == len(pens) and rec["weight"] == 10.0
+    assert rec["true_penalty"] == pytest.approx(float(pens.mean()), rel=1e-3)
+    assert rec["true_share_outside"] == pytest.approx(float((pens > 0).mean()))
+    plain = train_subspace(fam.path, tmp_path / "p", SMALL, train_scenes=[0, 1, 2, 3],
+                           val_scenes=[6], log=lambda *a: None, kind=registry.get("subspace"))
+    assert plain.meta["training"]["stability"]["strain_loss"] is None
+    assert plain.meta["weights"]["sha256"] != res.meta["weights"]["sha256"]
+    with pytest.raises(ValueError, match="strain_margin"):
+        train_subspace(fam.path, tmp_path / "bad", {**SMALL, "strain_weight": 1.0,
+                                                    "strain_margin": 1.5},
+                       train_scenes=[0, 1], log=lambda *a: None, kind=registry.get("subspace"))

@@ -78,12 +78,17 @@ def rest_positions(scene: Scene) -> np.ndarray:
 
 def pinned_mask(scene: Scene) -> np.ndarray:
     """Boolean `(V,)`: which vertices follow the pin script."""
-    m = np.zeros((scene.rows, scene.cols), dtype=bool)
-    if scene.pin in ("two_corners", "handle"):
+    return pin_layout(scene.rows, scene.cols, scene.pin)
+
+
+def pin_layout(rows: int, cols: int, pin: str) -> np.ndarray:
+    """`pinned_mask` of a grid and pin mode (what a scene family records, no Scene needed)."""
+    m = np.zeros((rows, cols), dtype=bool)
+    if pin in ("two_corners", "handle"):
         m[0, 0] = m[0, -1] = True
-    elif scene.pin == "one_corner":
+    elif pin == "one_corner":
         m[0, 0] = True
-    elif scene.pin == "top_edge":
+    elif pin == "top_edge":
         m[0, :] = True
     return m.reshape(-1)
 

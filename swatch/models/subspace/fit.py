@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from swatch.factory import cloth
 from swatch.learn.ordered import ordered_sum
 from swatch.learn.pca import PCABasis
 from swatch.learn.torchfit import _flat, _Reducer, _unflat_, build_net, run_epoch
@@ -37,8 +38,72 @@ def state_rows(state: str, q: np.ndarray, qd: np.ndarray, k: int) -> np.ndarray:
     return np.concatenate([q, q - prev], axis=1)
 
 
+def free_springs(family: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(I, J, rest) of a family's structural and shear springs between two free vertices,
+    indexed in the free vertices' order (the order of a decoded state): the springs the
+    stability loss reads. Springs to a pin are left out: in the pin frame a pinned vertex
+    sits at a per-scene start position (the orientation perturbation), the decode does not
+    carry it, and a cloth has only a handful of them."""
+    from swatch.models.subspace.strain_band import BAND_FAMILIES
+
+    rows, cols, h = int(family["rows"]), int(family["cols"]), float(family["spacing"])
+    free = ~cloth.pin_layout(rows, cols, str(family["pin"]))
+    ss = cloth.springs(rows, cols, h)
+    keep = np.isin(ss.family, BAND_FAMILIES) & free[ss.i] & free[ss.j]
+    where = np.cumsum(free) - 1
+    return (where[ss.i[keep]].astype(np.int64), where[ss.j[keep]].astype(np.int64),
+            ss.rest[keep].astype(np.float64))
+
+
+def strain_penalty(x: torch.Tensor, I: torch.Tensor, J: torch.Tensor, rest: torch.Tensor,
+                   margin: float) -> torch.Tensor:
+    """Per row of decoded positions `x` `(B, D)`: the mean over springs of
+    `(max(|l / L - 1| - margin, 0) / margin)^2` (a spring at twice the margin counts 1)."""
+    v = x.reshape(x.shape[0], -1, 3)
+    d = v[:, J] - v[:, I]
+    strain = torch.sqrt((d * d).sum(-1) + 1e-30) / rest - 1.0
+    over = torch.relu(strain.abs() - margin) / margin
+    return (over * over).mean(1)
+
+
 class SubspaceTraining:
     """The training half of `SubspaceModel`."""
+
+    def _strain_consts(self, family: dict) -> dict | None:
+        """float32 tensors of the stability loss (`strain_weight` > 0): the decode of the
+        standardised positions `x = x0 + z_q Uq` and the free springs; None when it is off."""
+        if not float(self.strain_weight) > 0:
+            return None
+        C = self.basis_.n_components_
+        U = self.basis_.components_
+        I, J, rest = free_springs(family)
+        return {"Uq": torch.from_numpy((self.s_std_[:C, None] * U).astype(np.float32)),
+                "x0": torch.from_numpy((self.basis_.mean_ + self.s_mean_[:C] @ U)
+                                       .astype(np.float32)),
+                "I": torch.from_numpy(I), "J": torch.from_numpy(J),
+                "rest": torch.from_numpy(rest.astype(np.float32)),
+                "margin": float(self.strain_margin), "weight": float(self.strain_weight)}
+
+    def _strain_on_truth(self, train: list[dict], sc: dict | None, comm) -> dict | None:
+        """The stability loss on true states (every 10th saved frame of the train scenes):
+        the pull it puts on the truth itself, its bias. Returns the mean penalty and the
+        share of states with a spring outside the margin; None when the loss is off."""
+        if sc is None:
+            return None
+        C = self.basis_.n_components_
+        tot = np.zeros(3)
+        with torch.no_grad():
+            for t in train:
+                z = torch.from_numpy(((t["s"][::10] - self.s_mean_) / self.s_std_)[:, :C]
+                                     .astype(np.float32))
+                p = strain_penalty(z @ sc["Uq"] + sc["x0"], sc["I"], sc["J"], sc["rest"],
+                                   sc["margin"]).numpy().astype(np.float64)
+                tot += [p.size, p.sum(), float((p > 0).sum())]
+        if comm is not None and comm.Get_size() > 1:
+            tot = ordered_sum(comm, (tot[None],), lambda b: (b.sum(0),), block=1)[0]
+        n = max(tot[0], 1.0)
+        return {"weight": sc["weight"], "margin": sc["margin"], "states": int(tot[0]),
+                "true_penalty": float(tot[1] / n), "true_share_outside": float(tot[2] / n)}
 
     def _fit_basis(self, data, comm, dim, ckdir, cache) -> PCABasis:
         """The PCA basis of the train scenes' positions, kept in a file so that a rerun (the
@@ -220,6 +285,8 @@ class SubspaceTraining:
         T, V = self._tensors(train), self._tensors(val)
         tc = {key: torch.from_numpy(v) for key, v in self._step_consts().items()}
         tc["w"] = torch.from_numpy(self.loss_weights_.astype(np.float32))
+        tc["strain"] = self._strain_consts(self.family_)
+        self.strain_truth_ = self._strain_on_truth(train, tc["strain"], comm)
         n_val = len(val) if comm is None else comm.allreduce(len(val))
         fingerprint = self._fingerprint(n_in, self._n_out())
         ckpt = None if ckdir is None else ckdir / CHECKPOINT_NAME
@@ -298,11 +365,17 @@ class SubspaceTraining:
             if r0.numel():
                 z = T["z"][r0] + torch.from_numpy(noise)
                 c = T["c"][r0]
+                sc = tc.get("strain")
                 for j in range(window):
                     z = self._advance(net, z, T["e"][r0 + j * k], T["e"][r0 + (j + 1) * k], c,
                                       tc)
                     err = z - T["z"][r0 + (j + 1) * k]
                     lsum = lsum + (err * err * tc["w"]).sum()
+                    if sc is not None:  # the stability loss on the model's own state
+                        C = sc["Uq"].shape[0]
+                        lsum = lsum + sc["weight"] * strain_penalty(
+                            z[:, :C] @ sc["Uq"] + sc["x0"], sc["I"], sc["J"], sc["rest"],
+                            sc["margin"]).sum()
                 (lsum / (gb.size * window)).backward()
             return lsum, int(r0.numel())
 
@@ -340,6 +413,7 @@ class SubspaceTraining:
         opt = torch.optim.AdamW(params, lr=lr, weight_decay=float(self.weight_decay))
         tc = {key: torch.from_numpy(v) for key, v in self._step_consts().items()}
         tc["w"] = torch.from_numpy(self.loss_weights_.astype(np.float32))
+        tc["strain"] = self._strain_consts(self.family_)
         V = self._tensors(val)
         n_val = len(val) if comm is None else comm.allreduce(len(val))
         by_scene: dict[int, list[dict]] = {}

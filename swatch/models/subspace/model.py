@@ -26,6 +26,12 @@ epoch, every global batch the same windows for any rank count, gradients summed 
   decoded vertex error) plus velocities scaled to the same size, and a share
   `component_weight` of the per-component standardised error so that small components are
   not left free to drift;
+- the stability loss (`strain_weight` w > 0): w x the mean over the decoded cloth's
+  structural and shear springs of `(max(|l / L - 1| - m, 0) / m)^2` (`strain_margin` m), on
+  every unrolled step of the model's own states. The strain band enforces the same bound at
+  rollout time; this asks the network to keep it, so the rollout needs no band. Its pull on
+  the true states (they stretch past m too, rarely) is measured on the train scenes and
+  recorded in model.json (`training.stability.strain_loss`);
 - after every epoch the val scenes are rolled out in the reduced space over their whole
   stored horizon (no physics needed) and the epoch with the lowest mean val error is kept.
 
@@ -97,6 +103,7 @@ class SubspaceModel(SubspaceTraining):
                  velocity_weight: float = 1.0, component_weight: float = 0.1,
                  project_strain: float | None = None, project_every: int = 1,
                  project_sweeps: int = 10, project_tether: float | None = None,
+                 strain_weight: float = 0.0, strain_margin: float = 0.01,
                  seed: int = 0, backend: str = "mpi"):
         self.n_components = n_components
         self.energy = energy
@@ -123,6 +130,8 @@ class SubspaceModel(SubspaceTraining):
         self.project_every = project_every
         self.project_sweeps = project_sweeps
         self.project_tether = project_tether
+        self.strain_weight = strain_weight
+        self.strain_margin = strain_margin
         self.seed = seed
         self.backend = backend
 
@@ -130,7 +139,8 @@ class SubspaceModel(SubspaceTraining):
                "lr", "unroll_lr", "weight_decay", "batch_size", "epochs", "unroll",
                "unroll_epochs", "noise", "clip", "sample_stride", "basis_stride",
                "basis_method", "velocity_weight", "component_weight", "project_strain",
-               "project_every", "project_sweeps", "project_tether", "seed", "backend")
+               "project_every", "project_sweeps", "project_tether", "strain_weight",
+               "strain_margin", "seed", "backend")
     #: parameters of models trained before DAgger moved out of the fit (read, then ignored)
     _LEGACY = ("dagger_rounds", "dagger_horizon", "dagger_every", "dagger_window",
                "dagger_epochs", "dagger_scene_stride", "dagger_max_stretch")
@@ -206,6 +216,10 @@ class SubspaceModel(SubspaceTraining):
                              f"{self.lr}, {self.unroll_lr}, {self.noise}")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"subspace: activation must be one of {sorted(_ACTIVATIONS)}")
+        if not float(self.strain_weight) >= 0 or not 0.0 < float(self.strain_margin) < 1.0:
+            raise ValueError(f"subspace: need strain_weight >= 0 and strain_margin in (0, 1) "
+                             f"(a strain, e.g. 0.01), got {self.strain_weight!r}, "
+                             f"{self.strain_margin!r}")
         return K // int(save_every)
 
     # ====================================================================== fitting
