@@ -53,8 +53,15 @@ def test_random_is_todays_draw_bit_for_bit(name):
     want = BEFORE[name]
     assert config_sha256(cfg) == want["config_sha256"]
     assert _scenes_sha(cfg, want["n"]) == want["scenes_sha256"]
-    if cfg.design.kind != "random":  # a shipped design (a corners set): pinned, not random
-        assert design.record(cfg)["n"] == cfg.n_scenes
+    if cfg.design.kind != "random" or cfg.design.corners_every:  # a shipped design (a
+        rec = design.record(cfg)  # corners set, training that visits the corners): pinned
+        assert rec["n"] == cfg.n_scenes
+        if cfg.design.corners_every:  # ... and off its corners, the random draw exactly
+            plain = cfg.replace(design={"kind": "random", "params": [], "corners_every": 0})
+            k = cfg.design.corners_every
+            for i in (1, 2, k - 1, k + 1):
+                assert sample_scene(cfg, cfg.seed, i) == sample_scene(plain, plain.seed, i)
+            assert sample_scene(cfg, cfg.seed, k) != sample_scene(plain, plain.seed, k)
         return
     said = cfg.replace(design={"kind": "random"})  # written out: the same config
     assert said == cfg and config_sha256(said) == want["config_sha256"]
