@@ -50,7 +50,7 @@ class SubspaceParams(DaggerOptions):
     strain_weight: float = option(0.0, "the stability loss: weight of the decoded cloth's "
                                   "spring strain beyond --strain-margin on every unrolled "
                                   "step (0: off)", metavar="W")
-    strain_margin: float = option(0.01, "strain the stability loss leaves free: springs "
+    strain_margin: float = option(0.1, "strain the stability loss leaves free: springs "
                                   "within 1 +- M of rest cost nothing", metavar="M")
     backend: str = option("mpi", "gradient all-reduce", choices=("mpi", "gloo"))
     project_strain: float | None = option(None, "the strain band: keep the decoded cloth's "

@@ -103,7 +103,7 @@ class SubspaceModel(SubspaceTraining):
                  velocity_weight: float = 1.0, component_weight: float = 0.1,
                  project_strain: float | None = None, project_every: int = 1,
                  project_sweeps: int = 10, project_tether: float | None = None,
-                 strain_weight: float = 0.0, strain_margin: float = 0.01,
+                 strain_weight: float = 0.0, strain_margin: float = 0.1,
                  seed: int = 0, backend: str = "mpi"):
         self.n_components = n_components
         self.energy = energy
