@@ -284,7 +284,9 @@ def with_new_fields(ev):
                  mm={"at_50": [1.0, 2.0, 7.0][i], "at_1s": 0.5, "rollout": 0.25,
                      "max_vertex": None if r["method"] == "fast-mlp" else 9.0},
                  spread_at={"1000": 0.01}, error_over_spread_at={"1000": 3.0},
-                 predictability_horizon=400 + 100 * i)
+                 predictability_horizon=400 + 100 * i,
+                 bar={"tolerance": 0.01, "spread_factor": 2.0},
+                 bar_at={"1000": i != 1} if r["method"] == "spring" else {})
         r["timing"].update(cost_output=3.0 if r["method"] == "spring" else r["timing"]["cost"],
                            speedup_output=r["timing"]["speedup"])
     return evaldata.Evaluation(ev.doc)
@@ -307,6 +309,9 @@ def test_method_table_shows_the_new_fields_where_present(ev):
     assert row["max rel_rmse over frames to 1000 (median)"] == "0.8%"  # 0.004, 0.008, 0.012
     assert row["cost at output rate CPU s/s (median) [speedup]"].startswith("3 [")
     assert row["rel_rmse / spread @1000 (median)"] == "3"
+    bar = "meets the bar @1000: rel_rmse <= max(1%, 2 s), plausible past the horizon (scenes)"
+    assert row[bar] == "2/3"  # scenes 0 and 2 meet it, scene 1 does not
+    assert table_row(report.method_table(new, "d"), "physics-coarse:2")[bar] == "-"
     mlp = table_row(report.method_table(new, "d"), "fast-mlp")
     assert mlp["mm worst vertex (median)"] == "-"  # null where the rollout stopped first
     assert mlp["max rel_rmse over frames to 1000 (median)"] == "1.2%"  # scene 1 failed

@@ -67,7 +67,30 @@ def output_columns(ev: Evaluation, at: int) -> list[tuple[str, object]]:
     if evaldata.has_field(ev, "error_over_spread_at"):
         cols.append((f"rel_rmse / spread @{at} (median)",
                      col(lambda e: evaldata.at_step(e, "error_over_spread_at", at))))
+    if evaldata.has_field(ev, "bar_at"):
+        cols.append((_bar_header(ev, at), lambda n, t: _bar_cell(ev, n, t, at)))
     return cols
+
+
+def _bar_header(ev: Evaluation, at: int) -> str:
+    """The per-scene bar's column header, with the bar's settings as recorded."""
+    bars = {(b.get("tolerance"), b.get("spread_factor")) for r in ev.doc["results"]
+            if isinstance(b := r.get("bar"), dict)}
+    if len(bars) == 1:
+        tol, c = next(iter(bars))
+        return (f"meets the bar @{at}: rel_rmse <= max({100 * tol:g}%, {c:g} s), "
+                "plausible past the horizon (scenes)")
+    return f"meets the physics-spread bar @{at} (scenes)"
+
+
+def _bar_cell(ev: Evaluation, name: str, tag: str, at: int) -> str:
+    """`k/n`: the scenes whose record meets the bar at `at` (docs/uncertainty.md); a scene
+    whose run stopped before `at` does not."""
+    pairs = ev.entries(name, tag)
+    marks = [(e.get("bar_at") or {}).get(str(at)) for _, e in pairs]
+    if all(m is None for m in marks):
+        return "-"
+    return f"{sum(m is True for m in marks)}/{len(marks)}"
 
 
 def _cost_cell(ev: Evaluation, name: str, tag: str) -> str:
