@@ -136,6 +136,12 @@ def test_a_tiny_experiment_runs_and_a_rerun_does_only_what_changed(tmp_path):
     assert second.count("== swatch train ") == 1 and "lin-alpha10" in second, second
     assert second.count("is up to date") == 3, second
     assert (out / "models" / "lin-alpha1" / "model.json").stat().st_mtime_ns == mtime
+    # the same OUT spelled another way (a symlink to it): the same commands, nothing retrains
+    link = out.parent / "same-out"
+    link.symlink_to(out, target_is_directory=True)
+    third = run_swatch(0, "experiment", str(exp), "--out", str(link), "--no-progress",
+                       "--stages", "train", timeout=600).stdout
+    assert "== swatch train " not in third and third.count("is up to date") == 4, third
     ev = json.loads((out / "eval" / "e" / "evaluation.json").read_text())
     assert "lin-alpha10" in {m["name"] for m in ev["methods"]}
 

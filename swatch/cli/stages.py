@@ -44,12 +44,29 @@ def stamp_of(argv: list[str], source: Path, model: Path) -> dict | None:
         return None
 
 
+def _canonical(argv: list[str]) -> list[str]:
+    """The arguments with every existing path resolved: `--out data/x` and `--out
+    /abs/data/x` (or a symlinked spelling) name the same directory, and a rerun spelled
+    differently is the same command, not a reason to train again."""
+    out = []
+    for a in argv:
+        p = Path(a)
+        out.append(str(p.resolve()) if not a.startswith("-") and ("/" in a or p.exists())
+                   and p.exists() else a)
+    return out
+
+
 def is_done(argv: list[str], source: Path, model: Path) -> bool:
     try:
         old = json.loads((model / STAMP).read_text())
     except (OSError, ValueError):
         return False
-    return old == stamp_of(argv, source, model)
+    new = stamp_of(argv, source, model)
+    if new is None or not isinstance(old, dict) or not isinstance(old.get("argv"), list):
+        return False
+    same = {k: v for k, v in old.items() if k != "argv"} == \
+        {k: v for k, v in new.items() if k != "argv"}
+    return same and _canonical(old["argv"]) == _canonical(new["argv"])
 
 
 def _source_of(stage: str, argv: list[str]) -> Path:
