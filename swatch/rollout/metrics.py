@@ -54,7 +54,8 @@ def rel_rmse_and_max(x_pred: np.ndarray, x_true: np.ndarray, free: np.ndarray, w
     """(rel_rmse, the largest free-vertex distance in metres) of one state from one
     difference: the judge's per-step pair."""
     d = np.asarray(x_pred, dtype=np.float64)[free] - np.asarray(x_true, dtype=np.float64)[free]
-    sq = np.sum(d * d, axis=-1)
+    with np.errstate(over="ignore", invalid="ignore"):  # an exploded state: inf, a failure
+        sq = np.sum(d * d, axis=-1)
     return float(np.sqrt(sq.mean()) / width), float(np.sqrt(sq.max()))
 
 
