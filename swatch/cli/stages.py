@@ -48,12 +48,8 @@ def _canonical(argv: list[str]) -> list[str]:
     """The arguments with every existing path resolved: `--out data/x` and `--out
     /abs/data/x` (or a symlinked spelling) name the same directory, and a rerun spelled
     differently is the same command, not a reason to train again."""
-    out = []
-    for a in argv:
-        p = Path(a)
-        out.append(str(p.resolve()) if not a.startswith("-") and ("/" in a or p.exists())
-                   and p.exists() else a)
-    return out
+    return [str(Path(a).resolve()) if not a.startswith("-") and Path(a).exists() else a
+            for a in argv]
 
 
 def is_done(argv: list[str], source: Path, model: Path) -> bool:
