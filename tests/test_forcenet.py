@@ -245,6 +245,27 @@ def test_a_killed_run_resumes_from_its_checkpoint_bit_identically(tmp_path):
     assert resumed.history_ == whole.history_
 
 
+def test_a_stop_signal_ends_training_after_an_epoch_and_the_rerun_resumes(tmp_path):
+    """A stop request (what SIGTERM or SIGUSR1 sets) ends the fit at the next epoch boundary
+    with `Preempted`, the checkpoint written; the rerun gives the uninterrupted weights."""
+    import signal
+
+    from swatch.core import signals
+
+    blocks = [states_from_frames(_sd(s)) for s in hookean_scenes(2, 100)]
+    params = {"hidden": 4, "depth": 1, "epochs": 3, "batch_size": 4}
+    whole = ForceNet(**params).fit(blocks)
+    signals._state["signum"] = int(signal.SIGTERM)
+    try:
+        with pytest.raises(signals.Preempted, match="epoch 1 of 3 done"):
+            ForceNet(**params).fit(blocks, checkpoint_dir=tmp_path)
+    finally:
+        signals.reset()
+    resumed = ForceNet(**params).fit(blocks, checkpoint_dir=tmp_path)
+    for a, b in zip(whole.nets_.parameters(), resumed.nets_.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
 def test_noise_copies_are_labelled_by_the_physics():
     from swatch.factory.solver import Physics
     sc = hookean_scenes(1, 100)[0]

@@ -518,3 +518,34 @@ def test_the_stability_loss_records_its_pull_on_the_true_states(fam, tmp_path):
         train_subspace(fam.path, tmp_path / "bad", {**SMALL, "strain_weight": 1.0,
                                                     "strain_margin": 1.5},
                        train_scenes=[0, 1], log=lambda *a: None, kind=registry.get("subspace"))
+
+
+def test_a_stop_signal_ends_training_after_an_epoch_and_the_rerun_resumes_to_the_same_model(
+        fam, tmp_path):
+    """A stop request (what SIGTERM or SIGUSR1 sets) ends the fit at the next epoch boundary
+    with `Preempted`, its checkpoint written; the rerun resumes from it and gives the
+    uninterrupted model's weights bit for bit."""
+    import signal
+
+    import torch
+
+    from swatch.core import signals
+    from swatch.factory.shards import Dataset
+    from swatch.models.subspace.model import SubspaceModel
+    from swatch.models.subspace.trajectories import load_family
+
+    data = load_family(Dataset(fam.path), train=[0, 1, 2, 3], val=[6])
+    whole = SubspaceModel(**SMALL).fit(data, checkpoint_dir=tmp_path / "a", log=lambda *a: None)
+    signals._state["signum"] = int(signal.SIGTERM)
+    try:
+        with pytest.raises(signals.Preempted, match="epoch 1 of 5 done"):
+            SubspaceModel(**SMALL).fit(data, checkpoint_dir=tmp_path / "b", log=lambda *a: None)
+    finally:
+        signals.reset()
+    assert (tmp_path / "b" / "checkpoint.pt").is_file()
+    said = []
+    again = SubspaceModel(**SMALL).fit(data, checkpoint_dir=tmp_path / "b", log=said.append)
+    assert not any("epoch 1/5" in line for line in said) and any("epoch 5/5" in line
+                                                                  for line in said)
+    a, b = whole.net_.state_dict(), again.net_.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -80,6 +80,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from swatch.core import signals
 from swatch.factory import cloth
 from swatch.factory.scene import Scene
 from swatch.factory.solver import from_soa, pack_params, to_soa
@@ -408,6 +409,10 @@ class ForceNet(LeastSquaresStages, RolloutModel):
                         "epoch": epoch, "history": history, "fingerprint": fingerprint})
                 if on_epoch is not None:
                     on_epoch(epoch, history[-1])
+                if epoch + 1 < int(self.epochs) and (sig := signals.agreed(comm)):
+                    kept = f", checkpoint {ckpt} kept for the rerun" if ckpt else ""
+                    raise signals.Preempted(f"forcenet epoch {epoch + 1} of {self.epochs} "
+                                            f"done{kept}", sig)
             if not (state is not None and state.get("lbfgs_done")) and (
                     int(self.lbfgs) > 0 or self.solve_output):
                 if self.solve_output:

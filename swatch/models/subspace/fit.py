@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from swatch.core import signals
 from swatch.factory import cloth
 from swatch.learn.ordered import ordered_sum
 from swatch.learn.pca import PCABasis
@@ -329,6 +330,10 @@ class SubspaceTraining:
                         "fingerprint": fingerprint, "best_score": best[0],
                         "best_epoch": best[1],
                         "best_model": best[2] if best[2] is not None else net.state_dict()})
+                if epoch + 1 < total and (sig := signals.agreed(comm)):  # a stop: the epoch
+                    kept = f", checkpoint {ckpt} kept for the rerun" if ckpt else ""  # is kept
+                    raise signals.Preempted(f"subspace epoch {epoch + 1} of {total} done{kept}",
+                                            sig)
         finally:
             reducer.close()
         if best[2] is not None:
