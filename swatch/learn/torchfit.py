@@ -163,6 +163,17 @@ def _write_checkpoint(path: Path, comm, state: dict) -> None:
         comm.Barrier()
 
 
+def stop_after_epoch(sig: int, ckpt: Path | None, done: str) -> None:
+    """Raise `Preempted` for a stop signal `sig` (0: none) agreed at an epoch boundary, after
+    the epoch's checkpoint is written: the torch trainers' one way to end early (`done`, e.g.
+    "epoch 3 of 40", is what the message says was finished)."""
+    if sig:
+        from swatch.core.signals import Preempted
+
+        kept = f", checkpoint {ckpt} kept for the rerun" if ckpt else ""
+        raise Preempted(f"{done} done{kept}", sig)
+
+
 def run_epoch(params: list, opt, reducer: _Reducer, perm, batch_size: int, batch_loss,
               lr_at, *, per_count: bool = False, clip: float = 0.0, on_batch=None
               ) -> tuple[float, float]:

@@ -92,6 +92,7 @@ from swatch.learn.torchfit import (
     _write_checkpoint,
     build_net,
     run_epoch,
+    stop_after_epoch,
 )
 from swatch.models.base import RolloutModel, Stepper
 from swatch.models.forcenet.kernel import ACTIVATIONS, buffers, forcenet_accel, forward_rows
@@ -409,10 +410,9 @@ class ForceNet(LeastSquaresStages, RolloutModel):
                         "epoch": epoch, "history": history, "fingerprint": fingerprint})
                 if on_epoch is not None:
                     on_epoch(epoch, history[-1])
-                if epoch + 1 < int(self.epochs) and (sig := signals.agreed(comm)):
-                    kept = f", checkpoint {ckpt} kept for the rerun" if ckpt else ""
-                    raise signals.Preempted(f"forcenet epoch {epoch + 1} of {self.epochs} "
-                                            f"done{kept}", sig)
+                if epoch + 1 < int(self.epochs):
+                    stop_after_epoch(signals.agreed(comm), ckpt,
+                                     f"forcenet epoch {epoch + 1} of {self.epochs}")
             if not (state is not None and state.get("lbfgs_done")) and (
                     int(self.lbfgs) > 0 or self.solve_output):
                 if self.solve_output:

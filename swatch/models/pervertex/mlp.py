@@ -42,6 +42,7 @@ from swatch.learn.torchfit import (  # noqa: F401 (shared by every torch model)
     _write_checkpoint,
     build_net,
     run_epoch,
+    stop_after_epoch,
 )
 
 
@@ -158,12 +159,8 @@ class MLPRegressor:
                         "epoch": epoch, "history": history, "fingerprint": fingerprint})
                 if on_epoch is not None:
                     on_epoch(epoch, history[-1])
-                if (should_stop is not None and epoch + 1 < int(self.epochs)
-                        and (sig := should_stop())):
-                    from swatch.core.signals import Preempted
-
-                    kept = f", checkpoint {ckpt} kept for the rerun" if ckpt else ""
-                    raise Preempted(f"epoch {epoch + 1} of {self.epochs} done{kept}", sig)
+                if should_stop is not None and epoch + 1 < int(self.epochs):
+                    stop_after_epoch(should_stop(), ckpt, f"epoch {epoch + 1} of {self.epochs}")
         finally:
             reducer.close()
         net.eval()

@@ -20,7 +20,14 @@ from swatch.core import signals
 from swatch.factory import cloth
 from swatch.learn.ordered import ordered_sum
 from swatch.learn.pca import PCABasis
-from swatch.learn.torchfit import _flat, _Reducer, _unflat_, build_net, run_epoch
+from swatch.learn.torchfit import (
+    _flat,
+    _Reducer,
+    _unflat_,
+    build_net,
+    run_epoch,
+    stop_after_epoch,
+)
 from swatch.models.subspace.trajectories import FamilySplit, basis_rows, read_trajectories
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -75,12 +82,9 @@ class SubspaceTraining:
         standardised positions `x = x0 + z_q Uq` and the free springs; None when it is off."""
         if not float(self.strain_weight) > 0:
             return None
-        C = self.basis_.n_components_
-        U = self.basis_.components_
+        Uq, x0 = self._position_decode()
         I, J, rest = free_springs(family)
-        return {"Uq": torch.from_numpy((self.s_std_[:C, None] * U).astype(np.float32)),
-                "x0": torch.from_numpy((self.basis_.mean_ + self.s_mean_[:C] @ U)
-                                       .astype(np.float32)),
+        return {"Uq": torch.from_numpy(Uq), "x0": torch.from_numpy(x0),
                 "I": torch.from_numpy(I), "J": torch.from_numpy(J),
                 "rest": torch.from_numpy(rest.astype(np.float32)),
                 "margin": float(self.strain_margin), "weight": float(self.strain_weight)}
@@ -330,10 +334,9 @@ class SubspaceTraining:
                         "fingerprint": fingerprint, "best_score": best[0],
                         "best_epoch": best[1],
                         "best_model": best[2] if best[2] is not None else net.state_dict()})
-                if epoch + 1 < total and (sig := signals.agreed(comm)):  # a stop: the epoch
-                    kept = f", checkpoint {ckpt} kept for the rerun" if ckpt else ""  # is kept
-                    raise signals.Preempted(f"subspace epoch {epoch + 1} of {total} done{kept}",
-                                            sig)
+                if epoch + 1 < total:
+                    stop_after_epoch(signals.agreed(comm), ckpt,
+                                     f"subspace epoch {epoch + 1} of {total}")
         finally:
             reducer.close()
         if best[2] is not None:
@@ -371,13 +374,13 @@ class SubspaceTraining:
                 z = T["z"][r0] + torch.from_numpy(noise)
                 c = T["c"][r0]
                 sc = tc.get("strain")
+                C = 0 if sc is None else sc["Uq"].shape[0]
                 for j in range(window):
                     z = self._advance(net, z, T["e"][r0 + j * k], T["e"][r0 + (j + 1) * k], c,
                                       tc)
                     err = z - T["z"][r0 + (j + 1) * k]
                     lsum = lsum + (err * err * tc["w"]).sum()
                     if sc is not None:  # the stability loss on the model's own state
-                        C = sc["Uq"].shape[0]
                         lsum = lsum + sc["weight"] * strain_penalty(
                             z[:, :C] @ sc["Uq"] + sc["x0"], sc["I"], sc["J"], sc["rest"],
                             sc["margin"]).sum()

@@ -283,6 +283,14 @@ class SubspaceModel(SubspaceTraining):
         step = z[:, C:] * tc["sd"] + tc["md"] + out * tc["se"] + tc["me"]
         return torch.cat([z[:, :C] + step * tc["iq"], (step - tc["md"]) * tc["id"]], dim=1)
 
+    def _position_decode(self) -> tuple[np.ndarray, np.ndarray]:
+        """float32 `(Uq, x0)` with free-vertex positions `x = x0 + z_q @ Uq` of a standardised
+        state: the inference decode and the stability loss's."""
+        C = self.basis_.n_components_
+        U = self.basis_.components_
+        return ((self.s_std_[:C, None] * U).astype(np.float32),
+                (self.basis_.mean_ + self.s_mean_[:C] @ U).astype(np.float32))
+
     def _fingerprint(self, n_in: int, n_out: int) -> str:
         trained = {k: v for k, v in self.get_params().items() if k not in ROLLOUT_PARAMS}
         h = hashlib.sha256(json.dumps([trained, n_in, n_out, self.constants_,
@@ -304,8 +312,7 @@ class SubspaceModel(SubspaceTraining):
         U = self.basis_.components_
         self._sc = {key: v.astype(np.float64) for key, v in self._step_consts().items()}
         # decode straight from the standardised state: x = x0 + z_q @ Uq, v = v0 + z_2 @ Uv
-        self._Uq = (self.s_std_[:C, None] * U).astype(np.float32)
-        self._x0 = (self.basis_.mean_ + self.s_mean_[:C] @ U).astype(np.float32)
+        self._Uq, self._x0 = self._position_decode()
         # ... and back (the strain band re-encodes positions): z_q = x @ Eq - eq
         self._Eq = (U / self.s_std_[:C, None]).T.astype(np.float32)
         self._eq = (U @ self.basis_.mean_ + self.s_mean_[:C]) / self.s_std_[:C]

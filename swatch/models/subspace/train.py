@@ -117,7 +117,7 @@ def train_subspace(dataset_path: str | Path, out: str | Path, params: dict, comm
                                    "unroll_epochs": int(est.unroll_epochs),
                                    "one_step_epochs": int(est.epochs),
                                    "loss": "every unrolled step, gradient through the unroll",
-                                   "strain_loss": getattr(est, "strain_truth_", None)},
+                                   "strain_loss": est.strain_truth_},
                      "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
     }
     meta.update(extra or {})
