@@ -3,7 +3,7 @@ physics-coarse:S bit for bit (pins placed by their script on the fine grid); its
 forces alone conserve linear and angular momentum; the compiled correction equals the numpy
 reference; the learned lift reproduces a curved sheet that bilinear interpolation flattens;
 `swatch train coarse` writes a model that loads, evaluates with cost and cost_output, and is
-the same bits on 1 and 2 ranks."""
+the same bits on 1 and 2 ranks; a stop signal ends the fit at a scene and the rerun resumes."""
 
 from __future__ import annotations
 
@@ -215,3 +215,43 @@ def test_train_load_evaluate_and_two_ranks_train_the_same_model(tmp_path):
     for r in mine:
         t = r["timing"]
         assert t["cost"] > 0 and t["cost_output"] > t["cost"]
+
+
+def test_a_stop_signal_ends_the_fit_at_a_scene_and_the_rerun_reuses_its_equations(
+        tmp_path, monkeypatch):
+    """A stop request (what SIGTERM or SIGUSR1 sets) ends the trajectory fit after the first
+    scene's normal equations, kept in the checkpoint directory; the rerun reads them back
+    instead of making them again and gives the uninterrupted fit's weights bit for bit."""
+    import signal
+
+    from swatch.core import signals
+    from swatch.models.coarse import train as tr
+
+    scenes = [scene_data(SCENE), scene_data(STIFF)]
+
+    def fit(ckpt):
+        est = CoarseNet(hidden=4, alpha=1.0, target="trajectory")
+        tr.fit_coarse(est, scenes, None, frame_stride=4, checkpoint_dir=ckpt)
+        return est
+
+    whole = fit(None)
+    signals._state["signum"] = int(signal.SIGTERM)
+    try:
+        with pytest.raises(signals.Preempted, match="1 of 2 scenes per rank done"):
+            fit(tmp_path / "ck")
+    finally:
+        signals.reset()
+    assert [p.name for p in (tmp_path / "ck").iterdir()] == [f"eqs-{SCENE.index:06d}.npz"]
+    made = []
+    real = tr.Restricted.normal_equations
+
+    def counted(self, knots):
+        made.append(self.index)
+        return real(self, knots)
+
+    monkeypatch.setattr(tr.Restricted, "normal_equations", counted)
+    again = fit(tmp_path / "ck")
+    assert made == [STIFF.index]  # the kept scene is read back, the other one made
+    assert np.array_equal(again.theta_, whole.theta_) and np.array_equal(again.lift_,
+                                                                         whole.lift_)
+    assert np.array_equal(again.knots_, whole.knots_)

@@ -3,6 +3,7 @@ learned lift, fitted by exact least squares on a dataset's train split (docs/coa
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,7 +79,8 @@ class CoarseKind(ModelKind):
         rank, size = comm.Get_rank(), comm.Get_size()
         t0 = time.perf_counter()
         mine = (ds.read_scene(i) for i in splits["train"][rank::size])
-        info = fit_coarse(est, mine, comm, params.frame_stride)
+        info = fit_coarse(est, mine, comm, params.frame_stride,
+                          checkpoint_dir=out / "checkpoint")
         info.update(seconds=time.perf_counter() - t0, ranks=size)
         if rank == 0:
             write_model(out, est, {"options": opts.to_dict(params), "splits": splits,
@@ -86,6 +88,7 @@ class CoarseKind(ModelKind):
                                    "split_seed": params.split_seed,
                                    "source": source_record(ds), "training": info,
                                    "n_weights": est.n_weights()}, self)
+            shutil.rmtree(out / "checkpoint", ignore_errors=True)
             print(f"swatch train: coarse S={est.coarsen} on {len(info['scenes'])} train "
                   f"scenes, {est.n_weights()} weights -> {out}")
         comm.Barrier()

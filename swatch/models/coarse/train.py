@@ -17,9 +17,18 @@ Rank-count independence: each rank reduces whole scenes to their normal equation
 thread); the per-scene sums are gathered and added in scene-index order, so 1 or N ranks give
 the same bits. The knots are quantiles of every train scene's coarse stretches, gathered
 the same way.
+
+Preemption: a scene's normal equations are the unit (the trajectory target's take about 20 s
+each). With a checkpoint directory each is kept there as it is made (`eqs-<scene>.npz`, with a
+fingerprint of the knots and options it was made with), every rank stops at the same scene
+boundary on SIGTERM/SIGUSR1 (`signals.agreed`), and a rerun reuses the kept equations.
 """
 
 from __future__ import annotations
+
+import hashlib
+import io
+from pathlib import Path
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -111,17 +120,72 @@ def _gather(comm, items: list) -> list:
     return sorted(allitems, key=lambda it: it[0])
 
 
-def fit_coarse(est: CoarseNet, scenes, comm=None, frame_stride: int = 1) -> dict:
+def fit_coarse(est: CoarseNet, scenes, comm=None, frame_stride: int = 1,
+               checkpoint_dir: str | Path | None = None) -> dict:
     """Fit `est` on this rank's train scenes (SceneData, an iterable); collective. Returns
     what model.json records of the fit (scenes, rows, explained fractions). BLAS runs on one
     thread throughout, the solves included: a threaded solve splits its sums by thread
-    count, and a serial run then differs from 1-thread MPI ranks in the last bits."""
+    count, and a serial run then differs from 1-thread MPI ranks in the last bits.
+    `checkpoint_dir`: where each scene's equations are kept for a rerun after a stop."""
     est._check()
     with threadpool_limits(1, user_api="blas"):
-        return _fit(est, scenes, comm, frame_stride)
+        return _fit(est, scenes, comm, frame_stride,
+                    None if checkpoint_dir is None else Path(checkpoint_dir))
 
 
-def _fit(est: CoarseNet, scenes, comm, frame_stride: int) -> dict:
+def _fingerprint(est: CoarseNet, knots: np.ndarray, frame_stride: int) -> str:
+    what = repr((est.get_params(), int(frame_stride))).encode() + knots.tobytes()
+    return hashlib.sha256(what).hexdigest()
+
+
+def _scene_equations(d: Restricted, knots: np.ndarray, ckpt: Path | None, fp: str) -> tuple:
+    """(index, G, b, y'y, lift equations) of one scene, read back from `ckpt` if kept there
+    with the same fingerprint, else made (and kept)."""
+    from swatch.core.atomic import write_bytes_atomic
+
+    path = None if ckpt is None else ckpt / f"eqs-{d.index:06d}.npz"
+    if path is not None and path.exists():
+        with np.load(path) as z:
+            if str(z["fingerprint"]) == fp:
+                lift = tuple(z[f"lift{i}"] for i in range(4)) if "lift0" in z else None
+                lift = None if lift is None else (*lift[:2], float(lift[2]), float(lift[3]))
+                return d.index, z["G"], z["b"], float(z["yy"]), lift
+    G, b, yy = d.normal_equations(knots)
+    if path is not None:
+        arrays = {"fingerprint": np.array(fp), "G": G, "b": b, "yy": np.float64(yy)}
+        if d.lift_eq is not None:
+            arrays.update({f"lift{i}": np.asarray(v) for i, v in enumerate(d.lift_eq)})
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        write_bytes_atomic(path, buf.getvalue())
+    return d.index, G, b, yy, d.lift_eq
+
+
+def _all_equations(data: list, knots: np.ndarray, comm, ckpt: Path | None, fp: str) -> list:
+    """Every scene's equations, in scene-index order on every rank; stops every rank at the
+    same scene boundary on a stop signal (each rank's k-th scene is one lockstep unit)."""
+    from swatch.core import signals
+
+    n = len(data) if comm is None else int(comm.allreduce(len(data), op=_max()))
+    out = []
+    for k in range(n):
+        if k < len(data):
+            out.append(_scene_equations(data[k], knots, ckpt, fp))
+        sig = signals.agreed(comm)
+        if sig and k + 1 < n:
+            kept = f", their equations kept in {ckpt} for the rerun" if ckpt else ""
+            raise signals.Preempted(f"coarse fit: {k + 1} of {n} scenes per rank done{kept}",
+                                    sig)
+    return _gather(comm, out)
+
+
+def _max():
+    from mpi4py import MPI
+
+    return MPI.MAX
+
+
+def _fit(est: CoarseNet, scenes, comm, frame_stride: int, ckpt: Path | None) -> dict:
     W = int(est.hidden)
     data = [Restricted(est, sd, frame_stride) for sd in scenes]
     samples = _gather(comm, [(d.index, d.stretches()) for d in data])
@@ -129,7 +193,7 @@ def _fit(est: CoarseNet, scenes, comm, frame_stride: int) -> dict:
         raise ValueError("coarse fit: no train scenes on any rank")
     knots = np.stack([pl.knots_from(np.concatenate([s[1][k] for s in samples]), W)
                       for k in range(pl.N_FAMILIES)])
-    eqs = _gather(comm, [(d.index, *d.normal_equations(knots), d.lift_eq) for d in data])
+    eqs = _all_equations(data, knots, comm, ckpt, _fingerprint(est, knots, frame_stride))
     G = sum(e[1] for e in eqs)
     b = sum(e[2] for e in eqs)
     yy = sum(e[3] for e in eqs)
