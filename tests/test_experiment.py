@@ -170,3 +170,26 @@ def test_a_broken_experiment_fails_by_name_before_any_work(tmp_path, edit, msg):
     assert proc.returncode == 2, proc.stderr
     assert msg in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_a_stage_stopped_by_a_signal_still_has_its_time_row(tmp_path, monkeypatch):
+    """A stage that ends in a stop signal keeps its time in the timing file (the report sums a
+    resumed stage's rows), writes no stamp, and the stop reaches the caller."""
+    from mpi4py import MPI
+
+    from swatch.cli.stages import STAMP, run_stage
+    from swatch.core import signals
+
+    (tmp_path / "stopper_stage.py").write_text(
+        "import time\nfrom swatch.core import signals\n"
+        "def main(argv):\n    time.sleep(0.2)\n"
+        "    raise signals.Preempted('epoch 1 of 2 done', 15)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    timing, out = tmp_path / "timing.tsv", tmp_path / "m"
+    with pytest.raises(signals.Preempted, match="epoch 1 of 2 done"):
+        run_stage("train", "stopper_stage", ["k", str(tmp_path)], out, MPI.COMM_SELF, timing,
+                  label="m")
+    rows = [line.split("\t") for line in timing.read_text().splitlines()]
+    assert rows[0] == ["stage", "seconds", "finished"] and len(rows) == 2
+    assert rows[1][0] == "train-m" and float(rows[1][1]) >= 0.2
+    assert not (out / STAMP).exists()

@@ -6,7 +6,8 @@ directory (`.stage.json`: its arguments, its source's checksum and the model.jso
 and is skipped while the stamp matches: the same command on the same data is not trained
 again. Every other stage resumes by itself (intact shards kept, records reused). A stop signal
 between stages ends the run with exit 75 on every rank; the stage's wall time is appended to a
-timing file (TSV: stage, seconds, finished) that reports include.
+timing file (TSV: stage, seconds, finished) that reports include, a run stopped by a signal's
+too, so a stage resumed three times has three rows.
 """
 
 from __future__ import annotations
@@ -88,7 +89,13 @@ def run_stage(stage: str, module: str, argv: list[str], out: Path, comm, timing:
     if rank == 0:
         print(f"\n== swatch {stage} " + " ".join(argv), flush=True)
     t0 = time.perf_counter()
-    rc = importlib.import_module(module).main(argv)
+    row = f"{stage}-{label or out.name}"
+    try:
+        rc = importlib.import_module(module).main(argv)
+    except signals.Preempted:  # the stopped run's time counts too: a resumed stage sums them
+        if rank == 0:
+            _time_row(timing, row, time.perf_counter() - t0)
+        raise
     if rc:
         raise RuntimeError(f"stage swatch {stage} {' '.join(argv)} exited {rc}")
     comm.Barrier()
@@ -97,12 +104,18 @@ def run_stage(stage: str, module: str, argv: list[str], out: Path, comm, timing:
             stamp = stamp_of(stamp_argv, _source_of(stage, argv), out)
             if stamp is not None:
                 write_json_atomic(out / STAMP, stamp)
-        if timing is not None:
-            timing.parent.mkdir(parents=True, exist_ok=True)
-            new = not timing.is_file()
-            with open(timing, "a") as f:
-                if new:
-                    f.write("stage\tseconds\tfinished\n")
-                f.write(f"{stage}-{label or out.name}\t{time.perf_counter() - t0:.1f}\t"
-                        f"{time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n")
+        _time_row(timing, row, time.perf_counter() - t0)
     return True
+
+
+def _time_row(timing: Path | None, row: str, seconds: float) -> None:
+    """Append one run of a stage to the timing file (a stage stopped by a signal and resumed
+    has a row per run; the report sums them)."""
+    if timing is None:
+        return
+    timing.parent.mkdir(parents=True, exist_ok=True)
+    new = not timing.is_file()
+    with open(timing, "a") as f:
+        if new:
+            f.write("stage\tseconds\tfinished\n")
+        f.write(f"{row}\t{seconds:.1f}\t{time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n")
