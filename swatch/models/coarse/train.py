@@ -27,7 +27,6 @@ boundary on SIGTERM/SIGUSR1 (`signals.agreed`), and a rerun reuses the kept equa
 from __future__ import annotations
 
 import hashlib
-import io
 from pathlib import Path
 
 import numpy as np
@@ -139,25 +138,21 @@ def _fingerprint(est: CoarseNet, knots: np.ndarray, frame_stride: int) -> str:
 
 
 def _scene_equations(d: Restricted, knots: np.ndarray, ckpt: Path | None, fp: str) -> tuple:
-    """(index, G, b, y'y, lift equations) of one scene, read back from `ckpt` if kept there
-    with the same fingerprint, else made (and kept)."""
-    from swatch.core.atomic import write_bytes_atomic
-
+    """(index, G, b, y'y, lift equations) of one scene, the pair law's read back from `ckpt`
+    if kept there with the same fingerprint, else made (and kept). The lift's equations are
+    cheap and already made with the scene (`Restricted`), so they are not kept."""
     path = None if ckpt is None else ckpt / f"eqs-{d.index:06d}.npz"
     if path is not None and path.exists():
         with np.load(path) as z:
             if str(z["fingerprint"]) == fp:
-                lift = tuple(z[f"lift{i}"] for i in range(4)) if "lift0" in z else None
-                lift = None if lift is None else (*lift[:2], float(lift[2]), float(lift[3]))
-                return d.index, z["G"], z["b"], float(z["yy"]), lift
+                return d.index, z["G"], z["b"], float(z["yy"]), d.lift_eq
     G, b, yy = d.normal_equations(knots)
     if path is not None:
-        arrays = {"fingerprint": np.array(fp), "G": G, "b": b, "yy": np.float64(yy)}
-        if d.lift_eq is not None:
-            arrays.update({f"lift{i}": np.asarray(v) for i, v in enumerate(d.lift_eq)})
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        write_bytes_atomic(path, buf.getvalue())
+        from swatch.core.atomic import write_bytes_atomic
+        from swatch.models.weights import encode
+
+        write_bytes_atomic(path, encode("npz", {"fingerprint": np.array(fp), "G": G, "b": b,
+                                                "yy": np.float64(yy)}))
     return d.index, G, b, yy, d.lift_eq
 
 
@@ -166,7 +161,7 @@ def _all_equations(data: list, knots: np.ndarray, comm, ckpt: Path | None, fp: s
     same scene boundary on a stop signal (each rank's k-th scene is one lockstep unit)."""
     from swatch.core import signals
 
-    n = len(data) if comm is None else int(comm.allreduce(len(data), op=_max()))
+    n = len(data) if comm is None else max(comm.allgather(len(data)))
     out = []
     for k in range(n):
         if k < len(data):
@@ -177,12 +172,6 @@ def _all_equations(data: list, knots: np.ndarray, comm, ckpt: Path | None, fp: s
             raise signals.Preempted(f"coarse fit: {k + 1} of {n} scenes per rank done{kept}",
                                     sig)
     return _gather(comm, out)
-
-
-def _max():
-    from mpi4py import MPI
-
-    return MPI.MAX
 
 
 def _fit(est: CoarseNet, scenes, comm, frame_stride: int, ckpt: Path | None) -> dict:
